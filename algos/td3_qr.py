@@ -91,6 +91,10 @@ class Args:
     """folder that holds the run folders"""
     run_name: Optional[str] = None
     """name of this run's folder (default: env__algo__N__seed__time)"""
+    resume: bool = False
+    """continue from the run folder's checkpoint.pt if there is one (needs --run-name)"""
+    checkpoint_freq: int = 50_000
+    """write checkpoint.pt (networks, optimisers, replay buffer, RNG states) every this many steps"""
     cuda: bool = True
     """use the GPU when there is one"""
     threads: int = 0
@@ -286,6 +290,16 @@ class ReplayBuffer:
         self.ptr = (self.ptr + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
+    def state_dict(self):
+        n = self.size
+        return {"ptr": self.ptr, "size": n, "obs": self.obs[:n], "next_obs": self.next_obs[:n],
+                "actions": self.actions[:n], "rewards": self.rewards[:n], "terminated": self.terminated[:n]}
+
+    def load_state_dict(self, state):
+        self.ptr, self.size = state["ptr"], state["size"]
+        for key in ["obs", "next_obs", "actions", "rewards", "terminated"]:
+            getattr(self, key)[: self.size] = state[key]
+
     def sample(self, batch_size):
         idx = torch.randint(self.size, (batch_size,), device=self.obs.device)
         return self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.terminated[idx]
@@ -319,9 +333,25 @@ def save_atomic(obj, path):
     os.replace(tmp, path)
 
 
+def rng_state() -> dict:
+    """Python, numpy and torch random states, in types that torch.load(weights_only=True) accepts."""
+    np_state = np.random.get_state()
+    return {"python": random.getstate(), "numpy_key": torch.from_numpy(np_state[1].copy()),
+            "numpy_rest": list(np_state[2:]), "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
+
+
+def set_rng_state(state: dict):
+    random.setstate(state["python"])
+    np.random.set_state(("MT19937", state["numpy_key"].numpy(), *state["numpy_rest"]))
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
 def check_args(args: Args):
     positive = ["n_quantiles", "total_timesteps", "buffer_size", "batch_size", "hidden_dim", "n_critics",
-                "eval_freq", "eval_episodes", "log_freq"]
+                "eval_freq", "eval_episodes", "log_freq", "checkpoint_freq"]
     for name in positive:
         if getattr(args, name) < 1:
             raise UserError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
@@ -339,6 +369,8 @@ def check_args(args: Args):
     for name in ["exploration_noise", "policy_noise", "noise_clip"]:
         if getattr(args, name) < 0:
             raise UserError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
+    if args.resume and not args.run_name:
+        raise UserError("--resume needs --run-name: the folder to continue")
 
 
 def open_run_dir(args: Args, algo: str) -> str:
@@ -388,12 +420,40 @@ def train(args: Args) -> dict:
     taus = fixed_fractions(args.n_quantiles, device)
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
 
+    modules = {"actor": actor, "critic": critic, "critic_target": critic_target,
+               "actor_opt": actor_opt, "critic_opt": critic_opt, "rb": rb}
+    modules["actor_target"] = actor_target
+
+    def save_checkpoint(step, elapsed):
+        state = {key: m.state_dict() for key, m in modules.items()}
+        save_atomic({**state, "step": step, "elapsed": elapsed, "rng": rng_state()}, ckpt_path)
+
+    ckpt_path = os.path.join(run_dir, "checkpoint.pt")
+    start_step, elapsed = 0, 0.0
+    summary_path = os.path.join(run_dir, "summary.json")
+    if args.resume and os.path.exists(summary_path):
+        with open(summary_path) as f:
+            return json.load(f)  # finished already: nothing to do
+    if args.resume and os.path.exists(ckpt_path):
+        ckpt = torch.load(ckpt_path, map_location=device, weights_only=True)
+        for key, m in modules.items():
+            m.load_state_dict(ckpt[key])
+        start_step, elapsed = ckpt["step"], ckpt["elapsed"]
+        set_rng_state(ckpt["rng"])
+
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump({**asdict(args), "algo": algo, "device": str(device)}, f, indent=2)
-    writer = SummaryWriter(run_dir)
-    eval_file = open(os.path.join(run_dir, "eval.csv"), "w", newline="")
+    eval_path = os.path.join(run_dir, "eval.csv")
+    kept_rows = []
+    if start_step and os.path.exists(eval_path):
+        with open(eval_path, newline="") as f:
+            kept_rows = [row for row in csv.reader(f)][1:]
+        kept_rows = [row for row in kept_rows if row and int(row[0]) <= start_step]
+    # purge_step hides TensorBoard events a killed run wrote after its checkpoint
+    writer = SummaryWriter(run_dir, purge_step=start_step + 1 if start_step else None)
+    eval_file = open(eval_path, "w", newline="")
     eval_csv = csv.writer(eval_file)
-    eval_csv.writerow(["step", "mean_return", "std_return", "wall_time"])
+    eval_csv.writerows([["step", "mean_return", "std_return", "wall_time"], *kept_rows])
     eval_file.flush()
 
     actor_loss = torch.zeros((), device=device)
@@ -444,15 +504,15 @@ def train(args: Args) -> dict:
             "actor": actor.state_dict(), "critic": critic.state_dict(),
         }, path)
 
-    env.action_space.seed(args.seed)
-    eval_env.reset(seed=args.seed + 10_000)
-    obs, _ = env.reset(seed=args.seed)
-    last_eval = (float("nan"), float("nan"))
-    start = time.time()
-    bar = tqdm(total=args.total_timesteps, disable=not (args.progress and sys.stderr.isatty()),
-               unit="step", dynamic_ncols=True)
+    # a resumed run starts a new episode: the simulator's state is not in the checkpoint
+    eval_env.reset(seed=args.seed + 10_000 + start_step)
+    obs, _ = env.reset(seed=args.seed + start_step)
+    last_eval = (float(kept_rows[-1][1]), float(kept_rows[-1][2])) if kept_rows else (float("nan"), float("nan"))
+    start = time.time() - elapsed
+    bar = tqdm(total=args.total_timesteps, initial=start_step, unit="step", dynamic_ncols=True,
+               disable=not (args.progress and sys.stderr.isatty()))
     try:
-        for step in range(1, args.total_timesteps + 1):
+        for step in range(start_step + 1, args.total_timesteps + 1):
             if step <= args.learning_starts:
                 action = np.random.uniform(-1.0, 1.0, act_dim).astype(np.float32)
             else:
@@ -482,6 +542,8 @@ def train(args: Args) -> dict:
                 bar.set_postfix(eval=f"{last_eval[0]:.1f}")
             if step % 1000 == 0:
                 writer.add_scalar("charts/SPS", step / (time.time() - start), step)
+            if step % args.checkpoint_freq == 0 and step < args.total_timesteps:
+                save_checkpoint(step, time.time() - start)
             bar.update(1)
     finally:
         bar.close()
@@ -489,8 +551,14 @@ def train(args: Args) -> dict:
         eval_file.close()
         env.close()
         eval_env.close()
-    return {"final_mean_return": last_eval[0], "final_std_return": last_eval[1], "run_dir": run_dir,
-            "steps": args.total_timesteps, "wall_time": time.time() - start}
+    summary = {"final_mean_return": last_eval[0], "final_std_return": last_eval[1], "run_dir": run_dir,
+               "steps": args.total_timesteps, "wall_time": time.time() - start, "algo": algo, "env": args.env,
+               "n_quantiles": args.n_quantiles, "seed": args.seed}
+    with open(summary_path, "w") as f:
+        json.dump(summary, f, indent=2)
+    if os.path.exists(ckpt_path):
+        os.remove(ckpt_path)  # finished: model.pt and the logs are what stays (a full buffer is GBs)
+    return summary
 
 
 def main():
@@ -503,6 +571,10 @@ def main():
     except FloatingPointError as e:
         print(f"error: {e}; the outputs written so far are kept", file=sys.stderr)
         sys.exit(1)
+    except KeyboardInterrupt:
+        print("interrupted: the outputs written so far are kept; --resume continues from the last checkpoint",
+              file=sys.stderr)
+        sys.exit(130)
     print(f"final evaluation: {result['final_mean_return']:.2f} +- {result['final_std_return']:.2f}; "
           f"outputs in {result['run_dir']}")
 
