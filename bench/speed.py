@@ -1,0 +1,137 @@
+"""Steps per second of the six scripts (and, with --peers, of SB3 SAC/TD3 and sb3-contrib TQC).
+
+    ./benchmark.sh --speed [--env HopperBulletEnv-v0] [--n-quantiles "7 51 100"] [--peers]
+
+Each configuration trains for `--warmup` updates after `--learning-starts` random steps, then the
+rate is measured over the next `--measure` steps: environment step, acting and one update each,
+no evaluation. The scripts run one at a time, each in its own process, with the threads torch
+gives them (so every row sees the same machine). Prints a Markdown table; --output also writes it.
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ALGOS = ["td3_qr", "td3_iqn", "td3_fqf", "sac_qr", "sac_iqn", "sac_fqf"]
+
+
+def sps_between(run_dir: str, first: int, last: int) -> float:
+    """Steps/s between two steps, from the cumulative charts/SPS the scripts log every 1000 steps."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
+    acc.Reload()
+    sps = {e.step: e.value for e in acc.Scalars("charts/SPS")}
+    t_first, t_last = first / sps[first], last / sps[last]  # seconds since the start at each step
+    return (last - first) / (t_last - t_first)
+
+
+def time_script(algo, env, n, learning_starts, warmup, measure, extra):
+    with tempfile.TemporaryDirectory() as tmp:
+        first = learning_starts + warmup
+        last = first + measure
+        cmd = [sys.executable, os.path.join(ROOT, "algos", f"{algo}.py"), "--env", env, "--n-quantiles", str(n),
+               "--total-timesteps", str(last + 1000), "--learning-starts", str(learning_starts),
+               "--eval-freq", str(10**9), "--eval-episodes", "1", "--no-progress", "--output-dir", tmp,
+               "--run-name", "speed", *extra]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            print(f"{algo} N={n} failed:\n{proc.stderr[-2000:]}", file=sys.stderr)
+            return float("nan")
+        return sps_between(os.path.join(tmp, "speed"), first, last)
+
+
+def time_peer(name, env_id, n, learning_starts, warmup, measure):
+    """SB3 SAC / TD3 or sb3-contrib TQC (2 critics, nothing truncated), same sizes as ours."""
+    import gymnasium as gym
+    import pybullet_envs_gymnasium  # noqa: F401
+    import torch
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    first = learning_starts + warmup
+    last = first + measure
+
+    class Clock(BaseCallback):
+        times = {}
+
+        def _on_step(self):
+            if self.num_timesteps in (first, last):
+                self.times[self.num_timesteps] = time.perf_counter()
+            return self.num_timesteps < last
+
+    kwargs = dict(learning_starts=learning_starts, batch_size=256, verbose=0, device="cpu",
+                  policy_kwargs=dict(net_arch=[256, 256], activation_fn=torch.nn.Tanh))
+    env = gym.make(env_id)
+    if name == "sb3_sac":
+        from stable_baselines3 import SAC as Algo
+    elif name == "sb3_td3":
+        from stable_baselines3 import TD3 as Algo
+    else:
+        from sb3_contrib import TQC as Algo
+        kwargs["top_quantiles_to_drop_per_net"] = 0
+        kwargs["policy_kwargs"].update(n_quantiles=n, n_critics=2)
+    model = Algo("MlpPolicy", env, **kwargs)
+    clock = Clock()
+    model.learn(total_timesteps=last + 1, callback=clock)
+    return (last - first) / (clock.times[last] - clock.times[first])
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default="HopperBulletEnv-v0")
+    p.add_argument("--algos", default=" ".join(ALGOS))
+    p.add_argument("--n-quantiles", default="7 51 100")
+    p.add_argument("--learning-starts", type=int, default=1000)
+    p.add_argument("--warmup", type=int, default=1000, help="updates before the measurement (a multiple of 1000)")
+    p.add_argument("--measure", type=int, default=2000, help="steps measured (a multiple of 1000)")
+    p.add_argument("--peers", action="store_true", help="also time SB3 SAC/TD3 and sb3-contrib TQC")
+    p.add_argument("--peer-measure", type=int, default=300, help="steps measured for the peers")
+    p.add_argument("--output", help="also write the Markdown table to this file")
+    args, extra = p.parse_known_args()
+    if (args.learning_starts + args.warmup) % 1000 or args.measure % 1000:
+        p.error("--learning-starts + --warmup and --measure must be multiples of 1000 (the SPS logging interval)")
+    ns = [int(n) for n in args.n_quantiles.split()]
+    algos = args.algos.split()
+    rows = {}
+    for algo in algos:
+        for n in ns:
+            rows[(algo, n)] = time_script(algo, args.env, n, args.learning_starts, args.warmup, args.measure, extra)
+            print(f"{algo} N={n}: {rows[(algo, n)]:.1f} steps/s", file=sys.stderr, flush=True)
+    peers = {}
+    if args.peers:
+        try:
+            import sb3_contrib  # noqa: F401
+            import stable_baselines3  # noqa: F401
+        except ImportError:
+            print("--peers: stable-baselines3 and sb3-contrib are not installed "
+                  "(pip install stable-baselines3==2.9.2 sb3-contrib==2.9.2); skipping them", file=sys.stderr)
+        else:
+            for name in ["sb3_td3", "sb3_sac"]:
+                peers[name] = time_peer(name, args.env, 0, args.learning_starts, args.warmup, args.peer_measure)
+                print(f"{name}: {peers[name]:.1f} steps/s", file=sys.stderr, flush=True)
+            for n in ns:
+                peers[f"tqc N={n}"] = time_peer("tqc", args.env, n, args.learning_starts, args.warmup, args.peer_measure)
+                print(f"tqc N={n}: {peers[f'tqc N={n}']:.1f} steps/s", file=sys.stderr, flush=True)
+
+    lines = [f"Steps/s on {args.env} (env step + acting + one update; batch 256, 2x256 networks, 2 critics)", "",
+             "| script | " + " | ".join(f"N = {n}" for n in ns) + " |", "|---|" + "---|" * len(ns)]
+    for algo in algos:
+        lines.append(f"| {algo} | " + " | ".join(f"{rows[(algo, n)]:.1f}" for n in ns) + " |")
+    if peers:
+        lines += ["", "| peer | steps/s |", "|---|---|"] + [f"| {k} | {v:.1f} |" for k, v in peers.items()]
+    table = "\n".join(lines)
+    print(table)
+    if args.output:
+        with open(args.output, "w") as f:
+            f.write(table + "\n")
+        with open(os.path.splitext(args.output)[0] + ".json", "w") as f:
+            json.dump({"scripts": {f"{a} N={n}": v for (a, n), v in rows.items()}, "peers": peers}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
