@@ -97,7 +97,7 @@ class Args:
     progress: bool = True
     """show a progress bar (only when stderr is a terminal)"""
     log_freq: int = 100
-    """write training scalars every this many updates"""
+    """write training scalars and steps/s every this many environment steps"""
 
 
 class UserError(Exception):
@@ -552,7 +552,7 @@ def train(args: Args) -> dict:
                 writer.add_scalar("eval/std_return", last_eval[1], step)
                 save_model(os.path.join(run_dir, "model.pt"))
                 bar.set_postfix(eval=f"{last_eval[0]:.1f}")
-            if step % 1000 == 0:
+            if step % args.log_freq == 0:
                 writer.add_scalar("charts/SPS", step / (time.time() - start), step)
             if step % args.checkpoint_freq == 0 and step < args.total_timesteps:
                 save_checkpoint(step, time.time() - start)

@@ -102,7 +102,7 @@ class Args:
     progress: bool = True
     """show a progress bar (only when stderr is a terminal)"""
     log_freq: int = 100
-    """write training scalars every this many updates"""
+    """write training scalars and steps/s every this many environment steps"""
 
 
 class UserError(Exception):
@@ -456,7 +456,7 @@ def train(args: Args) -> dict:
     eval_csv.writerows([["step", "mean_return", "std_return", "wall_time"], *kept_rows])
     eval_file.flush()
 
-    actor_loss = torch.zeros((), device=device)
+    actor_loss = None  # until the first delayed actor update
 
     def update(step):
         nonlocal actor_loss
@@ -489,11 +489,12 @@ def train(args: Args) -> dict:
                 for p_target, p in zip(actor_target.parameters(), actor.parameters()):
                     p_target.lerp_(p, args.tau)
 
-        if not (torch.isfinite(critic_loss) and torch.isfinite(actor_loss)):
-            raise FloatingPointError(f"non-finite loss at step {step}: critic {critic_loss.item()}, actor {actor_loss.item()}")
+        if not (torch.isfinite(critic_loss) and (actor_loss is None or torch.isfinite(actor_loss))):
+            raise FloatingPointError(f"non-finite loss at step {step}: critic {critic_loss.item()}, actor {actor_loss}")
         if step % args.log_freq == 0:
             writer.add_scalar("losses/critic_loss", critic_loss.item(), step)
-            writer.add_scalar("losses/actor_loss", actor_loss.item(), step)
+            if actor_loss is not None:
+                writer.add_scalar("losses/actor_loss", actor_loss.item(), step)
             writer.add_scalar("values/q_mean", quantiles.mean().item(), step)
 
     def save_model(path):
@@ -540,7 +541,7 @@ def train(args: Args) -> dict:
                 writer.add_scalar("eval/std_return", last_eval[1], step)
                 save_model(os.path.join(run_dir, "model.pt"))
                 bar.set_postfix(eval=f"{last_eval[0]:.1f}")
-            if step % 1000 == 0:
+            if step % args.log_freq == 0:
                 writer.add_scalar("charts/SPS", step / (time.time() - start), step)
             if step % args.checkpoint_freq == 0 and step < args.total_timesteps:
                 save_checkpoint(step, time.time() - start)

@@ -1,0 +1,195 @@
+"""Shared fixtures of the test suite: which scripts are tested, how they are imported and run.
+
+Every test is parametrized over the script names in ALGOS (or the TD3 / SAC / QR subsets derived
+from it): adding `td3_iqn`, `sac_iqn`, `td3_fqf`, `sac_fqf` to ALGOS extends the whole suite.
+
+    python -m pytest -q tests        (from the repository root)
+"""
+
+import csv
+import importlib.util
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+if str(REPO_ROOT) not in sys.path:  # `tests.nan_env` must be importable however pytest is started
+    sys.path.insert(0, str(REPO_ROOT))
+
+ALGOS = ["td3_qr", "sac_qr"]
+TD3_ALGOS = [name for name in ALGOS if name.startswith("td3_")]
+SAC_ALGOS = [name for name in ALGOS if name.startswith("sac_")]
+QR_ALGOS = [name for name in ALGOS if name.endswith("_qr")]  # the ones with fixed_fractions
+
+# Tiny but complete runs: every part of the loop (random steps, updates, logging, evaluation,
+# saving) runs in a few seconds on one core.
+TINY = dict(hidden_dim=32, batch_size=32, learning_starts=50, eval_episodes=1, n_quantiles=5,
+            threads=1, progress=False, seed=3)
+
+# End-to-end runs, one per (script, env), shared by all tests of tests/test_end_to_end.py.
+# Pendulum runs 1000 steps: five time-limit episode ends (every 200 steps) and one charts/SPS point
+# (logged every 1000 steps); total_timesteps is not a multiple of eval_freq on purpose.
+E2E_ENVS = {
+    "Pendulum-v1": dict(total_timesteps=1000, eval_freq=300),
+    "HopperBulletEnv-v0": dict(total_timesteps=300, eval_freq=120),
+}
+SUBPROCESS_TIMEOUT_S = 300
+
+
+@pytest.fixture
+def tiny_args():
+    """A fresh copy of TINY: Args overrides for a run of a few seconds."""
+    return dict(TINY)
+
+_modules = {}
+
+
+def load_algo(name: str):
+    """Import algos/<name>.py by path (once per session); importing must have no side effects."""
+    if name not in _modules:
+        path = REPO_ROOT / "algos" / f"{name}.py"
+        spec = importlib.util.spec_from_file_location(f"algos_{name}", path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = module  # dataclasses and pickling look the module up here
+        spec.loader.exec_module(module)
+        _modules[name] = module
+    return _modules[name]
+
+
+def _algo_fixture(fixture_name, names):
+    @pytest.fixture(name=fixture_name, params=names, ids=names, scope="session")
+    def _fixture(request):
+        return load_algo(request.param)
+
+    return _fixture
+
+
+algo = _algo_fixture("algo", ALGOS)
+td3_algo = _algo_fixture("td3_algo", TD3_ALGOS)
+sac_algo = _algo_fixture("sac_algo", SAC_ALGOS)
+qr_algo = _algo_fixture("qr_algo", QR_ALGOS)
+
+
+def cli_flags(**args) -> list:
+    """Args field values as tyro flags: n_quantiles=5 -> --n-quantiles 5, progress=False -> --no-progress."""
+    flags = []
+    for key, value in args.items():
+        flag = key.replace("_", "-")
+        if isinstance(value, bool):
+            flags.append(f"--{flag}" if value else f"--no-{flag}")
+        else:
+            flags += [f"--{flag}", str(value)]
+    return flags
+
+
+def _script_name(name_or_module) -> str:
+    return name_or_module if isinstance(name_or_module, str) else Path(name_or_module.__file__).stem
+
+
+def _run_script(name, flags: list) -> subprocess.CompletedProcess:
+    name = _script_name(name)
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT), *filter(None, [env.get("PYTHONPATH")])])
+    return subprocess.run([sys.executable, str(REPO_ROOT / "algos" / f"{name}.py"), *flags],
+                          cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT_S)
+
+
+@pytest.fixture(scope="session")
+def run_script():
+    """run_script(name_or_module, **args) runs `python algos/<name>.py` with those Args as flags, from the
+    repository root with the root on PYTHONPATH; returns the CompletedProcess (text stdout/stderr)."""
+    return lambda name, **args: _run_script(name, cli_flags(**args))
+
+
+@pytest.fixture(scope="session")
+def assert_error_exit():
+    """assert_error_exit(proc, code=None): the process failed with exactly one line on stderr,
+    starting with 'error:', and no traceback. Returns that line."""
+
+    def check(proc, code=None):
+        assert proc.returncode != 0, f"expected a failure, got exit 0; stdout:\n{proc.stdout}"
+        if code is not None:
+            assert proc.returncode == code, proc.stderr
+        assert "Traceback" not in proc.stderr, proc.stderr
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1, f"expected one line on stderr, got:\n{proc.stderr}"
+        assert lines[0].startswith("error:"), lines[0]
+        return lines[0]
+
+    return check
+
+
+@pytest.fixture(scope="session")
+def read_eval_csv():
+    """read_eval_csv(path) -> (header, rows as lists of strings)."""
+
+    def read(path):
+        with open(path, newline="") as f:
+            header, *rows = list(csv.reader(f))
+        return header, [row for row in rows if row]
+
+    return read
+
+
+@pytest.fixture(scope="session")
+def read_scalars():
+    """read_scalars(run_dir) -> {tag: [(step, value), ...]} from the run's TensorBoard event files."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    def read(run_dir):
+        acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})  # 0: keep every point
+        acc.Reload()
+        return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+    return read
+
+
+def expected_eval_steps(total_timesteps: int, eval_freq: int) -> list:
+    """One evaluation every eval_freq steps, plus the last step when it is not a multiple."""
+    steps = list(range(eval_freq, total_timesteps + 1, eval_freq))
+    return steps if steps and steps[-1] == total_timesteps else steps + [total_timesteps]
+
+
+@pytest.fixture(scope="session")
+def eval_steps():
+    return expected_eval_steps
+
+
+class E2ERun:
+    """One finished command-line run: the script, its Args overrides, the process and its folder."""
+
+    def __init__(self, name, env_id, args, proc, run_dir):
+        self.name, self.env_id, self.args, self.proc, self.run_dir = name, env_id, args, proc, run_dir
+        self.module = load_algo(name)
+
+    def __repr__(self):
+        return f"E2ERun({self.name}, {self.env_id})"
+
+
+@pytest.fixture(scope="session")
+def e2e_runs(tmp_path_factory):
+    """e2e_runs(name_or_module, env_id) -> E2ERun: the command-line run of E2E_ENVS[env_id], made once per session."""
+    cache = {}
+
+    def get(name, env_id):
+        name = _script_name(name)
+        if (name, env_id) not in cache:
+            output_dir = tmp_path_factory.mktemp(f"e2e_{name}_{env_id}")
+            args = dict(TINY, env=env_id, **E2E_ENVS[env_id], output_dir=str(output_dir), run_name="fixed")
+            proc = _run_script(name, cli_flags(**args))
+            cache[name, env_id] = E2ERun(name, env_id, args, proc, output_dir / "fixed")
+        return cache[name, env_id]
+
+    return get
+
+
+_E2E_PARAMS = [(name, env_id) for name in ALGOS for env_id in E2E_ENVS]
+
+
+@pytest.fixture(scope="session", params=_E2E_PARAMS, ids=[f"{n}-{e}" for n, e in _E2E_PARAMS])
+def e2e_run(request, e2e_runs):
+    """Each (script, env) of ALGOS x E2E_ENVS in turn, as e2e_runs gives it."""
+    return e2e_runs(*request.param)
