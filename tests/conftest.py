@@ -19,7 +19,7 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 if str(REPO_ROOT) not in sys.path:  # `tests.nan_env` must be importable however pytest is started
     sys.path.insert(0, str(REPO_ROOT))
 
-ALGOS = ["td3_qr", "sac_qr"]
+ALGOS = ["td3_qr", "sac_qr", "td3_iqn", "sac_iqn", "td3_fqf", "sac_fqf"]
 TD3_ALGOS = [name for name in ALGOS if name.startswith("td3_")]
 SAC_ALGOS = [name for name in ALGOS if name.startswith("sac_")]
 QR_ALGOS = [name for name in ALGOS if name.endswith("_qr")]  # the ones with fixed_fractions
@@ -30,8 +30,8 @@ TINY = dict(hidden_dim=32, batch_size=32, learning_starts=50, eval_episodes=1, n
             threads=1, progress=False, seed=3)
 
 # End-to-end runs, one per (script, env), shared by all tests of tests/test_end_to_end.py.
-# Pendulum runs 1000 steps: five time-limit episode ends (every 200 steps) and one charts/SPS point
-# (logged every 1000 steps); total_timesteps is not a multiple of eval_freq on purpose.
+# Pendulum runs 1000 steps: five time-limit episode ends (every 200 steps); total_timesteps is not
+# a multiple of eval_freq on purpose.
 E2E_ENVS = {
     "Pendulum-v1": dict(total_timesteps=1000, eval_freq=300),
     "HopperBulletEnv-v0": dict(total_timesteps=300, eval_freq=120),
@@ -39,10 +39,15 @@ E2E_ENVS = {
 SUBPROCESS_TIMEOUT_S = 300
 
 
+def tiny_for(name) -> dict:
+    """TINY for one script: the IQN and FQF critics also get a small fraction-embedding width."""
+    return dict(TINY) if _script_name(name).endswith("_qr") else dict(TINY, embedding_dim=32)
+
+
 @pytest.fixture
-def tiny_args():
-    """A fresh copy of TINY: Args overrides for a run of a few seconds."""
-    return dict(TINY)
+def tiny_args(algo):
+    """A fresh copy of TINY for the script under test: Args overrides for a run of a few seconds."""
+    return tiny_for(algo)
 
 _modules = {}
 
@@ -178,7 +183,7 @@ def e2e_runs(tmp_path_factory):
         name = _script_name(name)
         if (name, env_id) not in cache:
             output_dir = tmp_path_factory.mktemp(f"e2e_{name}_{env_id}")
-            args = dict(TINY, env=env_id, **E2E_ENVS[env_id], output_dir=str(output_dir), run_name="fixed")
+            args = dict(tiny_for(name), env=env_id, **E2E_ENVS[env_id], output_dir=str(output_dir), run_name="fixed")
             proc = _run_script(name, cli_flags(**args))
             cache[name, env_id] = E2ERun(name, env_id, args, proc, output_dir / "fixed")
         return cache[name, env_id]

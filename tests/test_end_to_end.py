@@ -12,7 +12,7 @@ import torch
 TRAINING_TAGS = ["losses/critic_loss", "losses/actor_loss", "values/q_mean"]
 EVAL_TAGS = ["eval/mean_return", "eval/std_return"]
 SAC_TAGS = ["losses/alpha"]
-SPS_EVERY = 1000  # the scripts write charts/SPS every 1000 environment steps
+SPS_EVERY = 100  # the scripts write charts/SPS every --log-freq (default 100) environment steps
 
 
 def make_env(env_id):

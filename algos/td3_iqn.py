@@ -1,0 +1,650 @@
+"""TD3 with an implicit quantile critic at sampled fractions (IQN style), single file.
+
+Method: Grün et al. 2022, "Invariance to Quantile Selection in Distributional Continuous Control";
+critic: Dabney et al. 2018 (IQN); base algorithm: Fujimoto et al. 2018 (TD3). Each twin critic
+takes a fraction tau as an input and predicts the quantile value Z(s, a, tau) = F^{-1}_{Z(s, a)}(tau);
+it is trained at N fractions tau ~ U(0, 1) sampled afresh for every forward pass; Q(s, a) is the
+mean over sampled fractions.
+
+    python algos/td3_iqn.py --env HopperBulletEnv-v0 --n-quantiles 7
+
+Choices the paper leaves open, and ours (one line of why each):
+- Twin-critic target: per sample, the critic whose quantiles have the lower mean supplies all target
+  atoms: the distributional form of clipped double-Q, so the target stays one coherent distribution.
+- Actor objective: maximise the first critic's Q (mean of its quantiles), as TD3.
+- Target atoms: the target critic at N' fresh fractions tau' ~ U(0, 1), as IQN; N' = N by default
+  (--n-target-quantiles, 0 meaning "same as N", like --threads 0), so one flag sets the resolution.
+- Actor's Q: the mean over K fresh fractions, K = N by default (--n-policy-quantiles; IQN used 32):
+  one flag sets the resolution of the whole method.
+- One set of fractions per forward pass, shared by all rows of the batch and by both critics: the
+  embedding then costs N x 64 x E instead of B x N x 64 x E, the loss stays an unbiased estimate of
+  the same expected loss, and both critics are compared at the same fractions, like for like.
+- Sampled fractions are clamped into [eps, 1 - eps] (eps = 2^-23): torch.rand can return exactly 0.
+- Merge: the features psi(s, a) (the second hidden layer's output, width E) times the fraction
+  embedding phi(tau), element-wise, right before the linear output layer (E -> 1) (IQN merges one
+  hidden layer earlier): then merge and output are one batched matmul (C, B, E) x (C, E, N), as
+  costly as QR's output layer, and no hidden layer runs B x N times.
+- Embedding width E = 256 = the hidden width (--embedding-dim): the paper's 3136 is the size of the
+  Atari IQN conv features (7 x 7 x 64), which a 2 x 256 MLP has no counterpart of.
+- Fraction embedding phi_c(tau) = ReLU(W_c cos(pi i tau) + b_c), i = 0..63, one per critic, as IQN.
+- Loss over the two critics: the sum of each critic's quantile Huber loss (as SB3 and CleanRL sum
+  the two MSE losses).
+- Hidden width 256: the paper's table prints 265, read as a typo for the usual 256 (--hidden-dim).
+- tanh activations: the paper's table names tanh for every variant but TD3 with fixed fractions.
+- One learning rate (paper: 2e-4) for critic and actor, as SB3 does.
+- Critic updated every step; actor and both target networks (polyak 0.005) every 2nd step; target
+  policy noise 0.2 clipped at 0.5; Gaussian exploration noise 0.1 (in the normalised action box):
+  the TD3 paper's values, which SB3, followed by the paper's code, keeps.
+- learning_starts 5000 uniform random steps: fills the buffer with diverse data first (CleanRL's
+  value; SB3 uses 100, which lets early updates overfit a handful of transitions).
+- Default N = 25: between the paper's 7 and 51; its main result is that N barely matters.
+- Evaluation every 5000 steps by default (the paper: every 1000; benchmark.sh passes 1000): five
+  deterministic episodes on Hopper cost about half as much time as 1000 training steps.
+- A time-limit end (truncated) bootstraps from the real final observation; only terminated stops it.
+"""
+
+import csv
+import json
+import math
+import os
+import random
+import sys
+import time
+from dataclasses import asdict, dataclass
+from typing import Optional
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+
+@dataclass
+class Args:
+    env: str = "HopperBulletEnv-v0"
+    """gymnasium id of the environment (Box action space); `module:EnvId` imports module first"""
+    n_quantiles: int = 25
+    """number N of sampled fractions each critic predicts quantiles at, per update"""
+    n_target_quantiles: int = 0
+    """number N' of fresh fractions the target critic is evaluated at (0: same as --n-quantiles)"""
+    n_policy_quantiles: int = 0
+    """number K of fresh fractions the actor's Q is the mean over (0: same as --n-quantiles)"""
+    seed: int = 1
+    """seed of the run (python, numpy, torch, environment)"""
+    total_timesteps: int = 1_000_000
+    """environment steps of the whole run"""
+    learning_starts: int = 5000
+    """uniform random steps before learning starts"""
+    buffer_size: int = 1_000_000
+    """replay buffer capacity"""
+    batch_size: int = 256
+    """transitions per update"""
+    gamma: float = 0.99
+    """discount factor"""
+    tau: float = 0.005
+    """polyak coefficient of the target networks"""
+    learning_rate: float = 2e-4
+    """Adam learning rate of critic and actor (the paper's TD3-IQN value)"""
+    hidden_dim: int = 256
+    """units in each of the two hidden layers of actor and critic"""
+    embedding_dim: int = 256
+    """width E of the critic's state-action features (its second hidden layer) and fraction embedding"""
+    n_cosines: int = 64
+    """number of cosines cos(pi i tau), i = 0..n-1, the fraction embedding starts from"""
+    n_critics: int = 2
+    """number of critics (the paper uses 2)"""
+    kappa: float = 1.0
+    """threshold of the quantile Huber loss"""
+    policy_delay: int = 2
+    """update the actor and the target networks every this many critic updates"""
+    exploration_noise: float = 0.1
+    """std of the Gaussian noise added to the actor's action while collecting data"""
+    policy_noise: float = 0.2
+    """std of the target policy smoothing noise"""
+    noise_clip: float = 0.5
+    """the target policy smoothing noise is clipped to [-noise_clip, noise_clip]"""
+    eval_freq: int = 5000
+    """evaluate every this many environment steps"""
+    eval_episodes: int = 5
+    """deterministic episodes per evaluation"""
+    output_dir: str = "runs"
+    """folder that holds the run folders"""
+    run_name: Optional[str] = None
+    """name of this run's folder (default: env__algo__N__seed__time)"""
+    resume: bool = False
+    """continue from the run folder's checkpoint.pt if there is one (needs --run-name)"""
+    checkpoint_freq: int = 50_000
+    """write checkpoint.pt (networks, optimisers, replay buffer, RNG states) every this many steps"""
+    cuda: bool = True
+    """use the GPU when there is one"""
+    threads: int = 0
+    """torch CPU threads (0: torch's default, one per core)"""
+    progress: bool = True
+    """show a progress bar (only when stderr is a terminal)"""
+    log_freq: int = 100
+    """write training scalars and steps/s every this many environment steps"""
+
+
+class UserError(Exception):
+    """A mistake in the input: reported as one line, exit status 2, no traceback."""
+
+
+# ---------------------------------------------------------------------------------------------
+# The math of the method
+# ---------------------------------------------------------------------------------------------
+
+
+def sample_fractions(n: int, device=None) -> torch.Tensor:
+    """n fractions tau ~ U(0, 1), strictly inside (0, 1): shape (n,).
+
+    torch.rand draws from [0, 1); the clamp to [eps, 1 - eps] keeps an exact 0 (and a 1 on devices
+    whose generator rounds up) out, at a bias far below float32's resolution of the mean.
+    """
+    eps = torch.finfo(torch.float32).eps
+    return torch.rand(n, device=device).clamp_(eps, 1 - eps)
+
+
+def cosine_features(taus: torch.Tensor, n_cosines: int) -> torch.Tensor:
+    """The IQN cosine basis of fractions: cos(pi * i * tau), i = 0..n_cosines-1.
+
+    taus (...,) -> (..., n_cosines); the i = 0 feature is the constant 1.
+    """
+    i = torch.arange(n_cosines, device=taus.device, dtype=taus.dtype)
+    return torch.cos(math.pi * i * taus.unsqueeze(-1))
+
+
+class _QuantileHuberLoss(torch.autograd.Function):
+    # Autograd through the pairwise (B, N, M) tensors keeps several of them for the backward pass
+    # (measured at B=256, N=M=100, two critics: 96 ms forward+backward); the gradient has a closed
+    # form of size (B, N), computed in the same pass (28 ms).
+    @staticmethod
+    def forward(ctx, quantiles, target, taus, kappa):
+        u = target.unsqueeze(-2) - quantiles.unsqueeze(-1)  # (..., N, M): u_ij = T_j - theta_i
+        taus = taus.unsqueeze(-1)
+        weight = torch.where(u < 0, 1 - taus, taus)  # |tau_i - 1{u_ij < 0}|
+        clipped = u.clamp(-kappa, kappa)
+        # clipped * (u - clipped / 2) is L_kappa(u): u^2/2 where |u| <= kappa, else kappa(|u| - kappa/2)
+        weighted_clip = weight * clipped
+        n_rows = quantiles.numel() // quantiles.shape[-1]
+        scale = 1.0 / (kappa * u.shape[-1] * n_rows)
+        loss = (weighted_clip * (u - 0.5 * clipped)).sum() * scale
+        # d rho / d theta_i = -|tau_i - 1{u < 0}| * clip(u, -kappa, kappa) / kappa
+        ctx.save_for_backward(weighted_clip.sum(-1) * -scale)
+        return loss
+
+    @staticmethod
+    def backward(ctx, grad_output):
+        (grad_quantiles,) = ctx.saved_tensors
+        return grad_output * grad_quantiles, None, None, None
+
+
+def quantile_huber_loss(quantiles, target, taus, kappa: float = 1.0) -> torch.Tensor:
+    """Quantile Huber loss of predictions `quantiles` at fractions `taus` against target atoms.
+
+        u_ij = T_j - theta_i
+        rho_tau(u) = |tau - 1{u < 0}| * L_kappa(u) / kappa,
+        L_kappa(u) = u^2 / 2 if |u| <= kappa else kappa * (|u| - kappa / 2)
+        loss = mean over rows of  sum_i  mean_j  rho_{tau_i}(u_ij)
+
+    quantiles (B, N) (or (..., B, N): every leading dimension counts as a row), taus broadcastable
+    to quantiles' shape, target (B, M) broadcastable likewise; the target is never differentiated.
+    Returns a scalar.
+    """
+    target = target.expand(*quantiles.shape[:-1], target.shape[-1])
+    taus = taus.expand_as(quantiles)
+    return _QuantileHuberLoss.apply(quantiles, target.detach(), taus.detach(), float(kappa))
+
+
+def lower_critic_atoms(quantiles: torch.Tensor, q_values: torch.Tensor) -> torch.Tensor:
+    """Per sample, the atoms of the critic with the lowest Q: distributional clipped double-Q.
+
+        k*(b) = argmin_k Q_k(b),  atoms(b) = Z_{k*(b)}(b)
+
+    quantiles (C, B, N), q_values (C, B) -> (B, N).
+    """
+    best = q_values.argmin(dim=0)  # (B,)
+    return quantiles[best, torch.arange(quantiles.shape[1], device=quantiles.device)]
+
+
+def bellman_target(rewards, terminated, next_atoms, gamma: float):
+    """Distributional Bellman target, one per target atom:
+
+        T_j = r + gamma * (1 - terminated) * Z'_j
+
+    rewards (B,), terminated (B,) in {0, 1}, next_atoms (B, M) -> (B, M).
+    Only `terminated` stops bootstrapping: a time-limit end bootstraps.
+    """
+    return rewards.unsqueeze(-1) + gamma * (1 - terminated.unsqueeze(-1)) * next_atoms
+
+
+# ---------------------------------------------------------------------------------------------
+# Networks
+# ---------------------------------------------------------------------------------------------
+
+
+class EnsembleLinear(nn.Module):
+    """n parallel linear layers, applied with one batched matrix product: (n, B, in) -> (n, B, out).
+
+    The twin critics are one module so that each layer is one matmul for both (speed); each member
+    is initialised as nn.Linear would be, independently.
+    """
+
+    def __init__(self, n: int, in_features: int, out_features: int):
+        super().__init__()
+        bound = 1 / math.sqrt(in_features)
+        self.weight = nn.Parameter(torch.empty(n, in_features, out_features).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(n, 1, out_features).uniform_(-bound, bound))
+
+    def forward(self, x):
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class ImplicitQuantileCritics(nn.Module):
+    """n_critics critics, each (s, a, tau) -> the quantile value Z(s, a, tau): (C, B, N) for N taus.
+
+        psi_c(s, a) = act(L2_c(act(L1_c([s, a]))))                 state-action features, width E
+        phi_c(tau)  = ReLU(W_c cos(pi i tau) + b_c), i = 0..63     fraction embedding (64 cosines), width E
+        Z_c(s, a, tau) = w_c . (psi_c(s, a) * phi_c(tau)) + b_c     Hadamard merge, linear output
+    """
+
+    def __init__(self, obs_dim, act_dim, hidden_dim, embedding_dim, n_cosines, n_critics, activation=nn.Tanh):
+        super().__init__()
+        self.n_critics, self.n_cosines = n_critics, n_cosines
+        self.features = nn.Sequential(
+            EnsembleLinear(n_critics, obs_dim + act_dim, hidden_dim),
+            activation(),
+            EnsembleLinear(n_critics, hidden_dim, embedding_dim),
+            activation(),
+        )
+        self.fraction_embedding = nn.Sequential(EnsembleLinear(n_critics, n_cosines, embedding_dim), nn.ReLU())
+        self.out = EnsembleLinear(n_critics, embedding_dim, 1)
+
+    def merge(self, features, embedding):
+        """Hadamard merge and output layer in one batched matmul:
+
+            Z_c[b, n] = sum_e w_c[e] * psi_c[b, e] * phi_c[n, e] + b_c  =  ((psi_c * w_c) @ phi_c^T)[b, n] + b_c
+
+        features psi (C, B, E), embedding phi (C, N, E) -> (C, B, N). The (C, B, N, E) product is
+        never formed: the cost is that of one (C, B, E) x (C, E, N) matmul.
+        """
+        scaled = features * self.out.weight.transpose(1, 2)  # (C, B, E) * (C, 1, E)
+        return torch.baddbmm(self.out.bias, scaled, embedding.transpose(1, 2))
+
+    def forward(self, obs, action, taus):
+        """obs (B, S), action (B, A), taus (N,) shared by all rows and critics -> (C, B, N)."""
+        x = torch.cat([obs, action], dim=-1)
+        features = self.features(x.expand(self.n_critics, *x.shape))  # (C, B, E)
+        cosines = cosine_features(taus, self.n_cosines)  # (N, n_cosines)
+        embedding = self.fraction_embedding(cosines.expand(self.n_critics, *cosines.shape))  # (C, N, E)
+        return self.merge(features, embedding)
+
+
+class Actor(nn.Module):
+    """Deterministic policy into the normalised action box [-1, 1]^A."""
+
+    def __init__(self, obs_dim, act_dim, hidden_dim, activation=nn.Tanh):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(obs_dim, hidden_dim), activation(), nn.Linear(hidden_dim, hidden_dim), activation(),
+            nn.Linear(hidden_dim, act_dim), nn.Tanh(),
+        )
+
+    def forward(self, obs):
+        return self.net(obs)
+
+    def act(self, obs):
+        """The deterministic action, as used in evaluation."""
+        return self.net(obs)
+
+
+# ---------------------------------------------------------------------------------------------
+# Environment, replay buffer, evaluation, outputs
+# ---------------------------------------------------------------------------------------------
+
+
+def make_env(env_id: str) -> gym.Env:
+    """gym.make with the Bullet ids registered; a user mistake becomes a UserError."""
+    import pybullet_envs_gymnasium  # noqa: F401  (registers HopperBulletEnv-v0 and friends)
+
+    try:
+        env = gym.make(env_id)
+    except (gym.error.Error, ImportError, ValueError) as e:
+        raise UserError(f"unknown environment {env_id!r}: {e}") from None
+    space = env.action_space
+    if not isinstance(space, gym.spaces.Box):
+        env.close()
+        raise UserError(f"environment {env_id!r} has a {type(space).__name__} action space; this script needs a Box")
+    if not (np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))):
+        env.close()
+        raise UserError(f"environment {env_id!r} has an unbounded action space; a tanh policy needs finite bounds")
+    if not isinstance(env.observation_space, gym.spaces.Box) or len(env.observation_space.shape) != 1:
+        env.close()
+        raise UserError(f"environment {env_id!r} needs a flat Box observation space, got {env.observation_space}")
+    return gym.wrappers.RecordEpisodeStatistics(env)
+
+
+class ReplayBuffer:
+    """Transitions (s, a, r, s', terminated) on the training device, sampled uniformly."""
+
+    def __init__(self, capacity, obs_dim, act_dim, device):
+        self.capacity, self.size, self.ptr = capacity, 0, 0
+        self.obs = torch.zeros(capacity, obs_dim, device=device)
+        self.next_obs = torch.zeros(capacity, obs_dim, device=device)
+        self.actions = torch.zeros(capacity, act_dim, device=device)
+        self.rewards = torch.zeros(capacity, device=device)
+        self.terminated = torch.zeros(capacity, device=device)
+
+    def add(self, obs, action, reward, next_obs, terminated):
+        i = self.ptr
+        self.obs[i] = torch.as_tensor(obs)
+        self.next_obs[i] = torch.as_tensor(next_obs)
+        self.actions[i] = torch.as_tensor(action)
+        self.rewards[i] = float(reward)
+        self.terminated[i] = float(terminated)
+        self.ptr = (self.ptr + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def state_dict(self):
+        n = self.size
+        return {"ptr": self.ptr, "size": n, "obs": self.obs[:n], "next_obs": self.next_obs[:n],
+                "actions": self.actions[:n], "rewards": self.rewards[:n], "terminated": self.terminated[:n]}
+
+    def load_state_dict(self, state):
+        self.ptr, self.size = state["ptr"], state["size"]
+        for key in ["obs", "next_obs", "actions", "rewards", "terminated"]:
+            getattr(self, key)[: self.size] = state[key]
+
+    def sample(self, batch_size):
+        idx = torch.randint(self.size, (batch_size,), device=self.obs.device)
+        return self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.terminated[idx]
+
+
+def to_env_action(action: np.ndarray, space: gym.spaces.Box) -> np.ndarray:
+    """Map a normalised action in [-1, 1]^A to the environment's box."""
+    return space.low + (action + 1.0) * 0.5 * (space.high - space.low)
+
+
+def evaluate(actor, env, episodes, device):
+    """Mean and std of the return of `episodes` deterministic episodes."""
+    returns = []
+    for _ in range(episodes):
+        obs, _ = env.reset()
+        done, total = False, 0.0
+        while not done:
+            with torch.no_grad():
+                action = actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)).cpu().numpy()
+            obs, reward, terminated, truncated, _ = env.step(to_env_action(action, env.action_space))
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    return float(np.mean(returns)), float(np.std(returns))
+
+
+def save_atomic(obj, path):
+    """torch.save to a temporary file, then rename: a kill during the save keeps the old file."""
+    tmp = f"{path}.tmp"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def rng_state() -> dict:
+    """Python, numpy and torch random states, in types that torch.load(weights_only=True) accepts."""
+    np_state = np.random.get_state()
+    return {"python": random.getstate(), "numpy_key": torch.from_numpy(np_state[1].copy()),
+            "numpy_rest": list(np_state[2:]), "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
+
+
+def set_rng_state(state: dict):
+    random.setstate(state["python"])
+    np.random.set_state(("MT19937", state["numpy_key"].numpy(), *state["numpy_rest"]))
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def check_args(args: Args):
+    positive = ["n_quantiles", "total_timesteps", "buffer_size", "batch_size", "hidden_dim", "n_critics",
+                "embedding_dim", "n_cosines", "eval_freq", "eval_episodes", "log_freq", "checkpoint_freq"]
+    for name in positive:
+        if getattr(args, name) < 1:
+            raise UserError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+    if args.learning_starts < 0 or args.threads < 0:
+        raise UserError("--learning-starts and --threads must not be negative")
+    for name in ["n_target_quantiles", "n_policy_quantiles"]:
+        if getattr(args, name) < 0:
+            raise UserError(f"--{name.replace('_', '-')} must not be negative (0: as --n-quantiles), got {getattr(args, name)}")
+    if not 0.0 <= args.gamma <= 1.0:
+        raise UserError(f"--gamma must lie in [0, 1], got {args.gamma}")
+    if not 0.0 < args.tau <= 1.0:
+        raise UserError(f"--tau must lie in (0, 1], got {args.tau}")
+    for name in ["learning_rate", "kappa"]:
+        if not getattr(args, name) > 0:
+            raise UserError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if args.policy_delay < 1:
+        raise UserError(f"--policy-delay must be at least 1, got {args.policy_delay}")
+    for name in ["exploration_noise", "policy_noise", "noise_clip"]:
+        if getattr(args, name) < 0:
+            raise UserError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
+    if args.resume and not args.run_name:
+        raise UserError("--resume needs --run-name: the folder to continue")
+
+
+def open_run_dir(args: Args, algo: str) -> str:
+    name = args.run_name or f"{args.env.replace(':', '_').replace('/', '_')}__{algo}__N{args.n_quantiles}__s{args.seed}__{int(time.time())}"
+    run_dir = os.path.join(args.output_dir, name)
+    try:
+        os.makedirs(run_dir, exist_ok=True)
+        probe = os.path.join(run_dir, ".write_test")
+        with open(probe, "w"):
+            pass
+        os.remove(probe)
+    except OSError as e:
+        raise UserError(f"cannot write the output folder {run_dir!r}: {e.strerror}") from None
+    return run_dir
+
+
+# ---------------------------------------------------------------------------------------------
+# Training
+# ---------------------------------------------------------------------------------------------
+
+
+def train(args: Args) -> dict:
+    """One whole run. Returns the final evaluation and where the outputs are."""
+    algo = os.path.basename(__file__)[: -len(".py")]
+    check_args(args)
+    env, eval_env = make_env(args.env), make_env(args.env)
+    run_dir = open_run_dir(args, algo)
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    actor = Actor(obs_dim, act_dim, args.hidden_dim).to(device)
+    actor_target = Actor(obs_dim, act_dim, args.hidden_dim).to(device)
+    actor_target.load_state_dict(actor.state_dict())
+    actor_target.requires_grad_(False)
+    critic = ImplicitQuantileCritics(obs_dim, act_dim, args.hidden_dim, args.embedding_dim, args.n_cosines,
+                                     args.n_critics).to(device)
+    critic_target = ImplicitQuantileCritics(obs_dim, act_dim, args.hidden_dim, args.embedding_dim, args.n_cosines,
+                                            args.n_critics).to(device)
+    critic_target.load_state_dict(critic.state_dict())
+    critic_target.requires_grad_(False)
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.learning_rate)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
+    n_target_quantiles = args.n_target_quantiles or args.n_quantiles  # N'
+    n_policy_quantiles = args.n_policy_quantiles or args.n_quantiles  # K
+    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
+
+    modules = {"actor": actor, "critic": critic, "critic_target": critic_target,
+               "actor_opt": actor_opt, "critic_opt": critic_opt, "rb": rb}
+    modules["actor_target"] = actor_target
+
+    def save_checkpoint(step, elapsed):
+        state = {key: m.state_dict() for key, m in modules.items()}
+        save_atomic({**state, "step": step, "elapsed": elapsed, "rng": rng_state()}, ckpt_path)
+
+    ckpt_path = os.path.join(run_dir, "checkpoint.pt")
+    start_step, elapsed = 0, 0.0
+    summary_path = os.path.join(run_dir, "summary.json")
+    if args.resume and os.path.exists(summary_path):
+        with open(summary_path) as f:
+            return json.load(f)  # finished already: nothing to do
+    if args.resume and os.path.exists(ckpt_path):
+        ckpt = torch.load(ckpt_path, map_location=device, weights_only=True)
+        for key, m in modules.items():
+            m.load_state_dict(ckpt[key])
+        start_step, elapsed = ckpt["step"], ckpt["elapsed"]
+        set_rng_state(ckpt["rng"])
+
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump({**asdict(args), "algo": algo, "device": str(device)}, f, indent=2)
+    eval_path = os.path.join(run_dir, "eval.csv")
+    kept_rows = []
+    if start_step and os.path.exists(eval_path):
+        with open(eval_path, newline="") as f:
+            kept_rows = [row for row in csv.reader(f)][1:]
+        kept_rows = [row for row in kept_rows if row and int(row[0]) <= start_step]
+    # purge_step hides TensorBoard events a killed run wrote after its checkpoint
+    writer = SummaryWriter(run_dir, purge_step=start_step + 1 if start_step else None)
+    eval_file = open(eval_path, "w", newline="")
+    eval_csv = csv.writer(eval_file)
+    eval_csv.writerows([["step", "mean_return", "std_return", "wall_time"], *kept_rows])
+    eval_file.flush()
+
+    actor_loss = None  # until the first delayed actor update
+
+    def update(step):
+        nonlocal actor_loss
+        obs, actions, rewards, next_obs, terminated = rb.sample(args.batch_size)
+        with torch.no_grad():
+            noise = (torch.randn_like(actions) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
+            next_actions = (actor_target(next_obs) + noise).clamp(-1.0, 1.0)
+            next_taus = sample_fractions(n_target_quantiles, device)  # (N',) fresh, for the batch and both critics
+            next_quantiles = critic_target(next_obs, next_actions, next_taus)  # (C, B, N')
+            next_atoms = lower_critic_atoms(next_quantiles, next_quantiles.mean(-1))
+            target = bellman_target(rewards, terminated, next_atoms, args.gamma)
+        taus = sample_fractions(args.n_quantiles, device)  # (N,)
+        quantiles = critic(obs, actions, taus)  # (C, B, N)
+        # the sum over critics of each critic's loss: the function averages over its leading dims
+        critic_loss = quantile_huber_loss(quantiles, target, taus, args.kappa) * args.n_critics
+        critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        critic_opt.step()
+
+        if step % args.policy_delay == 0:
+            # the critic is a constant of the actor's loss: skip its weight gradients
+            critic.requires_grad_(False)
+            actor_loss = -critic(obs, actor(obs), sample_fractions(n_policy_quantiles, device))[0].mean()
+            actor_opt.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            actor_opt.step()
+            critic.requires_grad_(True)
+
+            with torch.no_grad():
+                for p_target, p in zip(critic_target.parameters(), critic.parameters()):
+                    p_target.lerp_(p, args.tau)
+                for p_target, p in zip(actor_target.parameters(), actor.parameters()):
+                    p_target.lerp_(p, args.tau)
+
+        if not (torch.isfinite(critic_loss) and (actor_loss is None or torch.isfinite(actor_loss))):
+            raise FloatingPointError(f"non-finite loss at step {step}: critic {critic_loss.item()}, actor {actor_loss}")
+        if step % args.log_freq == 0:
+            writer.add_scalar("losses/critic_loss", critic_loss.item(), step)
+            if actor_loss is not None:
+                writer.add_scalar("losses/actor_loss", actor_loss.item(), step)
+            writer.add_scalar("values/q_mean", quantiles.mean().item(), step)
+
+    def save_model(path):
+        save_atomic({
+            "algo": algo, "obs_dim": obs_dim, "act_dim": act_dim, "hidden_dim": args.hidden_dim,
+            "n_quantiles": args.n_quantiles, "n_critics": args.n_critics,
+            "embedding_dim": args.embedding_dim, "n_cosines": args.n_cosines,
+            "action_low": env.action_space.low.tolist(), "action_high": env.action_space.high.tolist(),
+            "actor": actor.state_dict(), "critic": critic.state_dict(),
+        }, path)
+
+    # a resumed run starts a new episode: the simulator's state is not in the checkpoint
+    eval_env.reset(seed=args.seed + 10_000 + start_step)
+    obs, _ = env.reset(seed=args.seed + start_step)
+    last_eval = (float(kept_rows[-1][1]), float(kept_rows[-1][2])) if kept_rows else (float("nan"), float("nan"))
+    start = time.time() - elapsed
+    bar = tqdm(total=args.total_timesteps, initial=start_step, unit="step", dynamic_ncols=True,
+               disable=not (args.progress and sys.stderr.isatty()))
+    try:
+        for step in range(start_step + 1, args.total_timesteps + 1):
+            if step <= args.learning_starts:
+                action = np.random.uniform(-1.0, 1.0, act_dim).astype(np.float32)
+            else:
+                with torch.no_grad():
+                    action = actor(torch.as_tensor(obs, dtype=torch.float32, device=device)).cpu().numpy()
+                noise = np.random.normal(0.0, args.exploration_noise, act_dim)
+                action = np.clip(action + noise, -1.0, 1.0).astype(np.float32)
+            next_obs, reward, terminated, truncated, info = env.step(to_env_action(action, env.action_space))
+            # next_obs is the true successor also at a time limit: a single env does not autoreset
+            rb.add(obs, action, reward, next_obs, terminated)
+            obs = next_obs
+            if terminated or truncated:
+                writer.add_scalar("charts/episodic_return", info["episode"]["r"], step)
+                writer.add_scalar("charts/episodic_length", info["episode"]["l"], step)
+                obs, _ = env.reset()
+
+            if step > args.learning_starts:
+                update(step)
+
+            if step % args.eval_freq == 0 or step == args.total_timesteps:
+                last_eval = evaluate(actor, eval_env, args.eval_episodes, device)
+                eval_csv.writerow([step, f"{last_eval[0]:.4f}", f"{last_eval[1]:.4f}", f"{time.time() - start:.2f}"])
+                eval_file.flush()
+                writer.add_scalar("eval/mean_return", last_eval[0], step)
+                writer.add_scalar("eval/std_return", last_eval[1], step)
+                save_model(os.path.join(run_dir, "model.pt"))
+                bar.set_postfix(eval=f"{last_eval[0]:.1f}")
+            if step % args.log_freq == 0:
+                writer.add_scalar("charts/SPS", step / (time.time() - start), step)
+            if step % args.checkpoint_freq == 0 and step < args.total_timesteps:
+                save_checkpoint(step, time.time() - start)
+            bar.update(1)
+    finally:
+        bar.close()
+        writer.close()
+        eval_file.close()
+        env.close()
+        eval_env.close()
+    summary = {"final_mean_return": last_eval[0], "final_std_return": last_eval[1], "run_dir": run_dir,
+               "steps": args.total_timesteps, "wall_time": time.time() - start, "algo": algo, "env": args.env,
+               "n_quantiles": args.n_quantiles, "seed": args.seed}
+    with open(summary_path, "w") as f:
+        json.dump(summary, f, indent=2)
+    if os.path.exists(ckpt_path):
+        os.remove(ckpt_path)  # finished: model.pt and the logs are what stays (a full buffer is GBs)
+    return summary
+
+
+def main():
+    args = tyro.cli(Args)
+    try:
+        result = train(args)
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except FloatingPointError as e:
+        print(f"error: {e}; the outputs written so far are kept", file=sys.stderr)
+        sys.exit(1)
+    except KeyboardInterrupt:
+        print("interrupted: the outputs written so far are kept; --resume continues from the last checkpoint",
+              file=sys.stderr)
+        sys.exit(130)
+    print(f"final evaluation: {result['final_mean_return']:.2f} +- {result['final_std_return']:.2f}; "
+          f"outputs in {result['run_dir']}")
+
+
+if __name__ == "__main__":
+    main()
