@@ -1,0 +1,389 @@
+"""The paper's figures and tables from a sweep's finished runs.
+
+    python bench/plot.py DIR [--out FIGDIR]        (benchmark.sh --plot DIR calls this)
+
+Reads every run folder of DIR (config.json, eval.csv, summary.json; a folder with summary.json is a
+finished run; only finished runs are used) and writes into FIGDIR (default DIR/plots/):
+
+- learning curves, x = environment steps, y = evaluation return (eval.csv's mean over the
+  evaluation episodes), the line the mean over seeds and the band one standard deviation over seeds
+  (numpy's std, ddof=0), on the steps every seed has:
+  - <env>__<td3|sac>__N<n>__fractions.png: the three fraction strategies, fixed (QR), sampled (IQN),
+    learned (FQF), for one base algorithm and N (the paper's Ant figure);
+  - <env>__<algo>__resolutions.png: N = 7, 51, 100 for one algorithm (the paper's Hopper figure);
+  - <env>__N<n>__td3_vs_sac.png: TD3 against SAC, one panel per fraction strategy;
+- summary.csv / summary.md: per (environment, algorithm, N), over seeds: the final evaluation
+  return (the last row of eval.csv), the best one (the highest row), and the wall time of a run
+  (summary.json), each as mean and std;
+- compute_time.csv / compute_time.md: seconds per 1000 environment steps (a run's wall time, which
+  includes its evaluations, / steps * 1000) by algorithm and N, and the ratio to the QR variant of
+  the same base algorithm (the paper's section 5.1: IQN and FQF took up to 5 times as long as QR);
+- missing.txt, when the sweep is incomplete: the runs asked for (DIR/sweep.json, else every
+  combination of the environments, algorithms, N and seeds found) that have not finished.
+Figures and tables cover what exists, and say what is missing.
+"""
+
+import argparse
+import csv
+import json
+import re
+import sys
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+BASES = {"td3": "TD3", "sac": "SAC"}
+STRATEGIES = {"qr": "fixed (QR)", "iqn": "sampled (IQN)", "fqf": "learned (FQF)"}
+STRATEGY_COLORS = {"qr": "tab:blue", "iqn": "tab:orange", "fqf": "tab:green"}
+BASE_COLORS = {"td3": "tab:red", "sac": "tab:purple"}
+RUN_NAME = re.compile(r"^(?P<env>.+)__(?P<algo>[^_].*?)__N(?P<n>\d+)__s(?P<seed>\d+)$")
+
+
+class UserError(Exception):
+    """A mistake in the input: one line on stderr, exit status 2."""
+
+
+@dataclass
+class RunResult:
+    """One run folder: its key, its evaluation curve, and, when finished, its summary."""
+
+    env: str
+    algo: str
+    n_quantiles: int
+    seed: int
+    path: Path
+    steps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    returns: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    summary: dict = None
+
+    @property
+    def finished(self) -> bool:
+        return self.summary is not None
+
+    @property
+    def name(self) -> str:
+        return f"{self.env}__{self.algo}__N{self.n_quantiles}__s{self.seed}"
+
+
+def read_eval_csv(path: Path):
+    """eval.csv -> (steps, mean returns), in step order."""
+    with open(path, newline="") as f:
+        rows = [row for row in csv.DictReader(f) if row.get("step")]
+    steps = np.array([int(row["step"]) for row in rows], dtype=int)
+    returns = np.array([float(row["mean_return"]) for row in rows])
+    order = np.argsort(steps, kind="stable")
+    return steps[order], returns[order]
+
+
+def load_runs(sweep_dir: Path) -> list:
+    """Every run folder in sweep_dir (finished or not)."""
+    runs = []
+    for path in sorted(p for p in sweep_dir.iterdir() if p.is_dir()):
+        config_path, match = path / "config.json", RUN_NAME.match(path.name)
+        if config_path.exists():
+            with open(config_path) as f:
+                config = json.load(f)
+            key = (config["env"], config["algo"], int(config["n_quantiles"]), int(config["seed"]))
+        elif match:
+            key = (match["env"], match["algo"], int(match["n"]), int(match["seed"]))
+        else:
+            continue  # not a run folder (plots/, slurm/, ...)
+        run = RunResult(*key, path=path)
+        if (path / "eval.csv").exists():
+            run.steps, run.returns = read_eval_csv(path / "eval.csv")
+        if (path / "summary.json").exists() and len(run.steps):
+            with open(path / "summary.json") as f:
+                run.summary = json.load(f)
+        runs.append(run)
+    return runs
+
+
+def split_algo(algo: str):
+    """'sac_fqf' -> ('sac', 'fqf'); (None, None) for a name outside the 2 x 3 grid."""
+    base, _, strategy = algo.partition("_")
+    return (base, strategy) if base in BASES and strategy in STRATEGIES else (None, None)
+
+
+def algo_order(algo: str):
+    base, strategy = split_algo(algo)
+    if base is None:
+        return (2, 0, algo)
+    return (list(BASES).index(base), list(STRATEGIES).index(strategy), algo)
+
+
+# ---------------------------------------------------------------------------------------------
+# Statistics over seeds
+# ---------------------------------------------------------------------------------------------
+
+
+def curve_over_seeds(runs: list):
+    """Steps every run has, and the mean and std (ddof=0) over runs of the return at those steps."""
+    common = set(runs[0].steps.tolist())
+    for run in runs[1:]:
+        common &= set(run.steps.tolist())
+    steps = np.array(sorted(common), dtype=int)
+    table = np.stack([run.returns[np.searchsorted(run.steps, steps)] for run in runs])
+    return steps, table.mean(axis=0), table.std(axis=0)
+
+
+def mean_std(values) -> tuple:
+    values = np.asarray(values, dtype=float)
+    return float(values.mean()), float(values.std())
+
+
+def summary_rows(groups: dict) -> list:
+    """One row per (env, algo, N): final and best evaluation return and wall time, over seeds."""
+    rows = []
+    for (env, algo, n), runs in groups.items():
+        final = [run.returns[-1] for run in runs]
+        best = [run.returns.max() for run in runs]
+        wall = [run.summary["wall_time"] for run in runs]
+        rows.append({
+            "env": env, "algo": algo, "n_quantiles": n, "seeds": len(runs),
+            "final_return_mean": mean_std(final)[0], "final_return_std": mean_std(final)[1],
+            "best_return_mean": mean_std(best)[0], "best_return_std": mean_std(best)[1],
+            "wall_time_mean_s": mean_std(wall)[0], "wall_time_std_s": mean_std(wall)[1],
+        })
+    return rows
+
+
+def compute_time_rows(groups: dict) -> list:
+    """Seconds per 1000 steps per (env, algo, N), and the ratio to the same base algorithm's QR."""
+    per_1000 = {key: [run.summary["wall_time"] / run.summary["steps"] * 1000 for run in runs]
+                for key, runs in groups.items()}
+    rows = []
+    for (env, algo, n), values in per_1000.items():
+        base, _ = split_algo(algo)
+        qr = per_1000.get((env, f"{base}_qr", n)) if base else None
+        mean, std = mean_std(values)
+        rows.append({"env": env, "algo": algo, "n_quantiles": n, "runs": len(values),
+                     "s_per_1000_steps_mean": mean, "s_per_1000_steps_std": std,
+                     "ratio_to_qr": mean / np.mean(qr) if qr else float("nan")})
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------
+# Tables
+# ---------------------------------------------------------------------------------------------
+
+
+def write_csv(path: Path, rows: list):
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: f"{v:.6g}" if isinstance(v, float) else v for k, v in row.items()})
+
+
+def pm(mean, std, digits=1) -> str:
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def summary_markdown(rows: list) -> str:
+    lines = ["# Evaluation return per environment, algorithm and N", "",
+             "Mean ± std over seeds. Final: the last evaluation; best: the highest evaluation of each run; "
+             "wall time: of one run.", ""]
+    for env in sorted({row["env"] for row in rows}):
+        lines += [f"## {env}", "", "| algorithm | N | seeds | final return | best return | wall time per run (s) |",
+                  "|---|---:|---:|---:|---:|---:|"]
+        for row in [r for r in rows if r["env"] == env]:
+            lines.append(f"| {row['algo']} | {row['n_quantiles']} | {row['seeds']} "
+                         f"| {pm(row['final_return_mean'], row['final_return_std'])} "
+                         f"| {pm(row['best_return_mean'], row['best_return_std'])} "
+                         f"| {pm(row['wall_time_mean_s'], row['wall_time_std_s'])} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def compute_time_markdown(rows: list) -> str:
+    lines = ["# Compute time: seconds per 1000 environment steps", "",
+             "A run's wall time (training and its evaluations) / steps * 1000, mean ± std over runs; "
+             "in brackets the ratio to the QR variant of the same base algorithm at the same N "
+             "(the paper's section 5.1).", ""]
+    for env in sorted({row["env"] for row in rows}):
+        env_rows = [r for r in rows if r["env"] == env]
+        ns = sorted({r["n_quantiles"] for r in env_rows})
+        cells = {(r["algo"], r["n_quantiles"]): r for r in env_rows}
+        lines += [f"## {env}", "", "| algorithm | " + " | ".join(f"N = {n}" for n in ns) + " |",
+                  "|---|" + "---:|" * len(ns)]
+        for algo in sorted({r["algo"] for r in env_rows}, key=algo_order):
+            row = []
+            for n in ns:
+                cell = cells.get((algo, n))
+                if cell is None:
+                    row.append("–")
+                    continue
+                ratio = "" if np.isnan(cell["ratio_to_qr"]) else f" ({cell['ratio_to_qr']:.2f}x)"
+                row.append(pm(cell["s_per_1000_steps_mean"], cell["s_per_1000_steps_std"], 2) + ratio)
+            lines.append(f"| {algo} | " + " | ".join(row) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# Figures
+# ---------------------------------------------------------------------------------------------
+
+
+def draw(ax, runs: list, label: str, color=None, linestyle="-"):
+    steps, mean, std = curve_over_seeds(runs)
+    line, = ax.plot(steps, mean, label=f"{label} ({len(runs)} seeds)", color=color, linestyle=linestyle)
+    ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2, linewidth=0)
+
+
+def finish_axes(ax, title, missing=()):
+    """Title, labels, legend; `missing` names the curves that have no finished run (yet)."""
+    if missing:
+        ax.text(0.01, 0.01, "no finished runs: " + ", ".join(missing), transform=ax.transAxes,
+                fontsize=7, color="gray", va="bottom")
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("evaluation return")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+
+
+def save(fig, path: Path, written: list):
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    written.append(path)
+
+
+def make_figures(groups: dict, out: Path) -> list:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    envs = sorted({env for env, _, _ in groups})
+    ns = sorted({n for _, _, n in groups})
+    algos = sorted({algo for _, algo, _ in groups}, key=algo_order)
+    band = "mean over seeds ± 1 std"
+    for env in envs:
+        # the three fraction strategies, per base algorithm and N
+        for base in BASES:
+            for n in ns:
+                present = [s for s in STRATEGIES if (env, f"{base}_{s}", n) in groups]
+                if not present:
+                    continue
+                fig, ax = plt.subplots(figsize=(6, 4))
+                for s in present:
+                    draw(ax, groups[env, f"{base}_{s}", n], STRATEGIES[s], STRATEGY_COLORS[s])
+                missing = [f"{base}_{s}" for s in STRATEGIES if s not in present]
+                finish_axes(ax, f"{env}, {BASES[base]}, N = {n}: fraction strategies\n({band})", missing)
+                save(fig, out / f"{env}__{base}__N{n}__fractions.png", written)
+                plt.close(fig)
+        # the resolutions, per algorithm
+        for algo in algos:
+            present = [n for n in ns if (env, algo, n) in groups]
+            if not present:
+                continue
+            colors = plt.cm.viridis(np.linspace(0, 0.85, len(present)))
+            fig, ax = plt.subplots(figsize=(6, 4))
+            for n, color in zip(present, colors):
+                draw(ax, groups[env, algo, n], f"N = {n}", color)
+            finish_axes(ax, f"{env}, {algo}: resolutions\n({band})", [f"N = {n}" for n in ns if n not in present])
+            save(fig, out / f"{env}__{algo}__resolutions.png", written)
+            plt.close(fig)
+        # TD3 against SAC, one panel per fraction strategy
+        for n in ns:
+            panels = [s for s in STRATEGIES if any((env, f"{b}_{s}", n) in groups for b in BASES)]
+            if not panels:
+                continue
+            fig, axes = plt.subplots(1, len(panels), figsize=(max(6, 5 * len(panels)), 4.3), squeeze=False)
+            for ax, s in zip(axes[0], panels):
+                for base in BASES:
+                    if (env, f"{base}_{s}", n) in groups:
+                        draw(ax, groups[env, f"{base}_{s}", n], f"{base}_{s}", BASE_COLORS[base])
+                finish_axes(ax, STRATEGIES[s], [f"{b}_{s}" for b in BASES if (env, f"{b}_{s}", n) not in groups])
+            fig.suptitle(f"{env}, N = {n}: TD3 against SAC\n({band})", fontsize=11)
+            save(fig, out / f"{env}__N{n}__td3_vs_sac.png", written)
+            plt.close(fig)
+    return written
+
+
+# ---------------------------------------------------------------------------------------------
+# What is missing
+# ---------------------------------------------------------------------------------------------
+
+
+def expected_runs(sweep_dir: Path, runs: list) -> list:
+    """The names of the runs asked for: sweep.json's list, else every combination of what exists."""
+    sweep_json = sweep_dir / "sweep.json"
+    if sweep_json.exists():
+        with open(sweep_json) as f:
+            names = json.load(f)["runs"]
+        return names + [run.name for run in runs if run.name not in names]
+    keys = [sorted({getattr(run, k) for run in runs}) for k in ("env", "algo", "n_quantiles", "seed")]
+    return [f"{e}__{a}__N{n}__s{s}" for e in keys[0] for a in keys[1] for n in keys[2] for s in keys[3]]
+
+
+def missing_report(sweep_dir: Path, runs: list) -> list:
+    """One line per run asked for that has not finished, saying how far it got."""
+    by_name = {run.name: run for run in runs}
+    lines = []
+    for name in expected_runs(sweep_dir, runs):
+        run = by_name.get(name)
+        if run is not None and run.finished:
+            continue
+        if run is None:
+            state = "not started"
+        elif (run.path / "failed.json").exists():
+            with open(run.path / "failed.json") as f:
+                state = f"failed (exit {json.load(f)['exit_code']}), log {run.path / 'run.log'}"
+        else:
+            state = f"unfinished, last evaluation at step {run.steps[-1]}" if len(run.steps) else "unfinished"
+        lines.append(f"{name}: {state}")
+    return lines
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="benchmark.sh --plot", description=__doc__.split("\n")[0])
+    p.add_argument("sweep_dir", metavar="DIR", help="the sweep's --output-dir")
+    p.add_argument("--out", help="folder for the figures and tables (default: DIR/plots)")
+    args = p.parse_args(argv)
+    sweep_dir = Path(args.sweep_dir)
+    if not sweep_dir.is_dir():
+        raise UserError(f"{sweep_dir} is not a folder")
+    runs = load_runs(sweep_dir)
+    finished = [run for run in runs if run.finished]
+    if not finished:
+        raise UserError(f"{sweep_dir} has no finished run (a run folder with summary.json)")
+    out = Path(args.out) if args.out else sweep_dir / "plots"
+    out.mkdir(parents=True, exist_ok=True)
+
+    groups = defaultdict(list)
+    for run in sorted(finished, key=lambda r: (r.env, algo_order(r.algo), r.n_quantiles, r.seed)):
+        groups[run.env, run.algo, run.n_quantiles].append(run)
+    groups = dict(groups)
+
+    figures = make_figures(groups, out)
+    summary, compute = summary_rows(groups), compute_time_rows(groups)
+    write_csv(out / "summary.csv", summary)
+    write_csv(out / "compute_time.csv", compute)
+    (out / "summary.md").write_text(summary_markdown(summary))
+    (out / "compute_time.md").write_text(compute_time_markdown(compute))
+
+    missing = missing_report(sweep_dir, runs)
+    (out / "missing.txt").unlink(missing_ok=True)
+    print(f"{len(finished)} finished runs in {len(groups)} groups (env, algorithm, N): "
+          f"{len(figures)} figures, summary.md/.csv, compute_time.md/.csv in {out}")
+    if missing:
+        (out / "missing.txt").write_text("\n".join(missing) + "\n")
+        print(f"incomplete sweep: {len(missing)} run(s) asked for have not finished (all in {out / 'missing.txt'}):")
+        for line in missing[:10]:
+            print(f"  {line}")
+        if len(missing) > 10:
+            print(f"  ... and {len(missing) - 10} more")
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main())
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)

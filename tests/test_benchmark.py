@@ -1,0 +1,411 @@
+"""Tests of benchmark.sh: the run matrix, local sweeps (interrupted, failing), SLURM, and --plot.
+
+The sweeps are real: tiny runs of the real scripts (a few hundred steps of HopperBulletEnv-v0 with
+32-unit networks), so each run takes seconds, most of it starting Python. The SLURM test needs a
+SLURM cluster: it uses a running one, or starts a single-node one on localhost with
+tests/slurm/start_slurm.sh (root and Debian's slurm-wlm and munge), and skips where it can't.
+"""
+
+import csv
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+BENCHMARK = REPO_ROOT / "benchmark.sh"
+START_SLURM = REPO_ROOT / "tests" / "slurm" / "start_slurm.sh"
+
+ALL_ALGOS = ["td3_qr", "td3_iqn", "td3_fqf", "sac_qr", "sac_iqn", "sac_fqf"]
+PAPER_ENVS = ["AntBulletEnv-v0", "HopperBulletEnv-v0", "HumanoidBulletEnv-v0"]
+ENV = "HopperBulletEnv-v0"
+STEPS, EVAL_FREQ = 300, 100
+# A tiny sweep: every evaluation and checkpoint of a real run, in seconds.
+TINY = ["--envs", ENV, "--total-timesteps", str(STEPS), "--eval-freq", str(EVAL_FREQ), "--eval-episodes", "1"]
+TINY_SCRIPT_FLAGS = ["--", "--hidden-dim", "32", "--batch-size", "32", "--learning-starts", "50",
+                     "--checkpoint-freq", "100"]
+TIMEOUT_S = 300
+
+
+def benchmark(*args, timeout=TIMEOUT_S, **kwargs) -> subprocess.CompletedProcess:
+    """./benchmark.sh ARGS with this interpreter; the CompletedProcess, text output."""
+    env = {**os.environ, "PYTHON": sys.executable, **kwargs.pop("env", {})}
+    return subprocess.run(["bash", str(BENCHMARK), *map(str, args)], capture_output=True, text=True,
+                          env=env, timeout=timeout, **kwargs)
+
+
+def dry_run(*args) -> list:
+    """The commands --dry-run prints, each split into its words."""
+    proc = benchmark("--dry-run", *args)
+    assert proc.returncode == 0, proc.stderr
+    return [line.split() for line in proc.stdout.splitlines() if not line.startswith("#")]
+
+
+def flag(cmd: list, name: str) -> str:
+    return cmd[cmd.index(name) + 1]
+
+
+def run_name(env, algo, n, seed) -> str:
+    return f"{env}__{algo}__N{n}__s{seed}"
+
+
+def read_eval(path: Path):
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    return [int(r["step"]) for r in rows], [float(r["mean_return"]) for r in rows]
+
+
+def failing_interpreter(path: Path, run_args: str) -> Path:
+    """An interpreter for --python that fails at once (exit 1, an error line) the run whose
+    command contains `run_args`, and runs every other with this Python."""
+    path.write_text("#!/bin/bash\n"
+                    f'if [[ " $* " == *"{run_args} "* ]]; then echo "error: failure forced by the test" >&2; exit 1; fi\n'
+                    f'exec "{sys.executable}" "$@"\n')
+    path.chmod(0o755)
+    return path
+
+
+def assert_complete(run_dir: Path, steps=STEPS):
+    """A finished run folder: every output, evaluations at every EVAL_FREQ steps, none twice."""
+    for name in ["config.json", "eval.csv", "model.pt", "summary.json", "run.log"]:
+        assert (run_dir / name).exists(), f"{run_dir.name} has no {name}"
+    assert list(run_dir.glob("events.out.tfevents.*")), f"{run_dir.name} has no TensorBoard events"
+    assert not (run_dir / "failed.json").exists(), (run_dir / "failed.json").read_text()
+    eval_steps, _ = read_eval(run_dir / "eval.csv")
+    assert eval_steps == list(range(EVAL_FREQ, steps + 1, EVAL_FREQ)), f"{run_dir.name}: {eval_steps}"
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["steps"] == steps
+
+
+# ---------------------------------------------------------------------------------------------
+# The run matrix (--dry-run): fast
+# ---------------------------------------------------------------------------------------------
+
+
+def test_default_is_the_papers_sweep():
+    cmds = dry_run()
+    assert len(cmds) == 6 * 3 * 3 * 10
+    names = [flag(c, "--run-name") for c in cmds]
+    assert len(set(names)) == len(names)
+    assert {Path(c[1]).stem for c in cmds} == set(ALL_ALGOS)
+    assert {flag(c, "--env") for c in cmds} == set(PAPER_ENVS)
+    assert {flag(c, "--n-quantiles") for c in cmds} == {"7", "51", "100"}
+    assert {flag(c, "--seed") for c in cmds} == {str(s) for s in range(1, 11)}
+    for c in cmds:
+        assert (flag(c, "--total-timesteps"), flag(c, "--eval-freq"), flag(c, "--eval-episodes")) == ("1000000", "1000", "5")
+        assert "--resume" in c and "--no-progress" in c
+        algo, n, seed = Path(c[1]).stem, flag(c, "--n-quantiles"), flag(c, "--seed")
+        assert flag(c, "--run-name") == run_name(flag(c, "--env"), algo, n, seed)
+
+
+def test_flags_narrow_the_sweep(tmp_path):
+    cmds = dry_run("--algos", "sac_qr sac_fqf", "--envs", ENV, "--n-quantiles", "7 51 100", "--seeds", "3",
+                   "--total-timesteps", "5000", "--output-dir", tmp_path, "--jobs", "2", "--", "--hidden-dim", "64")
+    expected = {run_name(ENV, a, n, s) for a in ["sac_qr", "sac_fqf"] for n in [7, 51, 100] for s in [1, 2, 3]}
+    assert {flag(c, "--run-name") for c in cmds} == expected and len(cmds) == 18
+    cores = len(os.sched_getaffinity(0))
+    for c in cmds:
+        assert Path(flag(c, "--output-dir")) == tmp_path
+        assert flag(c, "--total-timesteps") == "5000"
+        assert flag(c, "--threads") == str(max(1, cores // 2))
+        assert c[-2:] == ["--hidden-dim", "64"]  # flags after -- go to the scripts, last
+    assert not any(tmp_path.iterdir()), "--dry-run must write nothing"
+    cmds = dry_run("--algos", "td3_qr", "--envs", ENV, "--n-quantiles", "7", "--seeds", "11-13 20")
+    seeds = {flag(c, "--seed") for c in cmds}
+    assert seeds == {"11", "12", "13", "20"}
+
+
+def test_dry_run_skips_finished_runs(tmp_path):
+    finished = tmp_path / run_name(ENV, "td3_qr", 7, 2)
+    finished.mkdir()
+    (finished / "summary.json").write_text("{}")
+    (tmp_path / run_name(ENV, "td3_qr", 7, 1)).mkdir()  # started, not finished: runs again (resumes)
+    cmds = dry_run("--algos", "td3_qr", "--envs", ENV, "--n-quantiles", "7", "--seeds", "3", "--output-dir", tmp_path)
+    assert [flag(c, "--seed") for c in cmds] == ["1", "3"]
+
+
+def test_slurm_dry_run_prints_the_array(tmp_path):
+    proc = benchmark("--dry-run", "--slurm", "--algos", "td3_qr sac_qr", "--envs", ENV, "--n-quantiles", "7 51",
+                     "--seeds", "2", "--output-dir", tmp_path, "--partition", "gpu", "--time", "24:00:00",
+                     "--cpus-per-task", "4", "--gpus", "1", "--account", "rl", "--array-parallel", "3")
+    assert proc.returncode == 0, proc.stderr
+    sbatch, *cmds = proc.stdout.splitlines()
+    assert sbatch.startswith("# sbatch ")
+    for option in ["--array=0-7%3", "--partition=gpu", "--time=24:00:00", "--cpus-per-task=4", "--gpus=1",
+                   "--account=rl", str(REPO_ROOT / "bench" / "slurm_job.sh"), "--slurm-task"]:
+        assert option in sbatch.split(), option
+    assert len(cmds) == 8 and all(flag(c.split(), "--threads") == "4" for c in cmds)
+
+
+def test_user_errors(tmp_path, assert_error_exit):
+    assert_error_exit(benchmark("--seeds", "0", "--dry-run"), code=2)
+    assert_error_exit(benchmark("--n-quantiles", "7 x", "--dry-run"), code=2)
+    assert "no_such_algo.py" in assert_error_exit(benchmark("--algos", "no_such_algo", "--output-dir", tmp_path), code=2)
+    # one folder never mixes settings: a sweep (all finished: nothing runs) records them ...
+    done = tmp_path / run_name(ENV, "td3_qr", 7, 1)
+    done.mkdir()
+    (done / "summary.json").write_text("{}")
+    sweep = ["--algos", "td3_qr", "--envs", ENV, "--n-quantiles", "7", "--seeds", "1", "--output-dir", tmp_path]
+    proc = benchmark(*sweep)
+    assert proc.returncode == 0 and "1 finished already, 0 to run" in proc.stdout, proc.stdout + proc.stderr
+    # ... and a sweep with other settings into the same folder is refused
+    assert "other settings" in assert_error_exit(benchmark(*sweep, "--total-timesteps", "5"), code=2)
+
+
+# ---------------------------------------------------------------------------------------------
+# A tiny real sweep, interrupted and run again: 2 algorithms x 1 env x 2 N x 2 seeds
+# ---------------------------------------------------------------------------------------------
+
+SWEEP_ALGOS, SWEEP_NS, SWEEP_SEEDS = ["td3_qr", "sac_qr"], [7, 51], [1, 2]
+SWEEP_RUNS = [run_name(ENV, a, n, s) for a in SWEEP_ALGOS for n in SWEEP_NS for s in SWEEP_SEEDS]
+
+
+def sweep_args(output_dir):
+    return ["--algos", " ".join(SWEEP_ALGOS), "--n-quantiles", " ".join(map(str, SWEEP_NS)),
+            "--seeds", str(len(SWEEP_SEEDS)), *TINY, "--output-dir", output_dir, "--jobs", "2", *TINY_SCRIPT_FLAGS]
+
+
+FAILS_FIRST = run_name(ENV, "td3_qr", 7, 2)  # fails in the first, interrupted sweep
+
+
+@pytest.fixture(scope="module")
+def tiny_sweep(tmp_path_factory):
+    """The tiny sweep, interrupted (SIGINT, as Ctrl-C) while some runs have finished and another has
+    a checkpoint, then the same command again to the end. In the first sweep the run FAILS_FIRST
+    fails. Returns what each step saw."""
+    out = tmp_path_factory.mktemp("sweep")
+    python = failing_interpreter(tmp_path_factory.mktemp("bin") / "python",
+                                 "td3_qr.py --env HopperBulletEnv-v0 --n-quantiles 7 --seed 2")
+    env = {**os.environ, "PYTHON": sys.executable}
+    first = subprocess.Popen(["bash", str(BENCHMARK), "--python", str(python), *map(str, sweep_args(out))],
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    deadline = time.time() + TIMEOUT_S
+    while time.time() < deadline and first.poll() is None:
+        finished = [n for n in SWEEP_RUNS if (out / n / "summary.json").exists()]
+        midway = [n for n in SWEEP_RUNS if (out / n / "checkpoint.pt").exists() and n not in finished]
+        if len(finished) >= 2 and midway:
+            break
+        time.sleep(0.05)
+    assert first.poll() is None, "the sweep ended before it could be interrupted midway"
+    first.send_signal(signal.SIGINT)
+    first_output, _ = first.communicate(timeout=60)
+    before = {n: ((out / n / "summary.json").stat().st_mtime_ns, (out / n / "run.log").read_text())
+              for n in SWEEP_RUNS if (out / n / "summary.json").exists()}
+    midway = [n for n in SWEEP_RUNS if (out / n / "checkpoint.pt").exists() and n not in before]
+    assert midway, "no run was stopped midway"
+    second = benchmark(*sweep_args(out))
+    return {"dir": out, "first": first, "first_output": first_output, "finished_before": before,
+            "midway": midway, "second": second}
+
+
+def test_interrupted_sweep_stops_cleanly(tiny_sweep):
+    assert tiny_sweep["first"].returncode == 130, tiny_sweep["first_output"]
+    assert "interrupted" in tiny_sweep["first_output"]
+    assert "run the same command again" in tiny_sweep["first_output"]
+    for name in tiny_sweep["midway"]:  # the runs stopped midway kept a checkpoint and are not "failed"
+        assert not (tiny_sweep["dir"] / name / "failed.json").exists()
+    # the failed run was reported, and the sweep went on: runs after it in order finished
+    assert f"FAILED {FAILS_FIRST} (exit 1: error: failure forced by the test)" in tiny_sweep["first_output"]
+    first_started = run_name(ENV, "td3_qr", 7, 1)  # the only run started before the failure
+    assert [name for name in tiny_sweep["finished_before"] if name != first_started]
+
+
+def test_rerun_finishes_everything_and_redoes_nothing(tiny_sweep):
+    out, second, before = tiny_sweep["dir"], tiny_sweep["second"], tiny_sweep["finished_before"]
+    assert second.returncode == 0, second.stdout + second.stderr
+    assert f"{len(before)} finished already, {len(SWEEP_RUNS) - len(before)} to run" in second.stdout
+    for name in SWEEP_RUNS:
+        assert_complete(out / name)
+    for name, (mtime, log) in before.items():  # finished runs: not started again, outputs untouched
+        assert (out / name / "summary.json").stat().st_mtime_ns == mtime
+        assert (out / name / "run.log").read_text() == log
+        assert name not in second.stdout
+    for name in tiny_sweep["midway"]:  # runs stopped midway: resumed from their checkpoint
+        assert f"resumed {name}" in second.stdout
+        log = (out / name / "run.log").read_text()
+        assert "stopped by the sweep (interrupted)" in log and "resume from checkpoint.pt" in log
+    assert json.loads((out / "sweep.json").read_text())["runs"] == SWEEP_RUNS
+    # the run that failed the first time was tried again, finished, and lost its failed.json
+    log = (out / FAILS_FIRST / "run.log").read_text()
+    assert "error: failure forced by the test" in log and log.count("=== ") == 4  # 2 tries: start, end
+
+
+def test_failed_run_is_reported_and_the_rest_finish(tmp_path):
+    failed, other = run_name(ENV, "td3_qr", 7, 1), run_name(ENV, "td3_qr", 7, 2)
+    python = failing_interpreter(tmp_path / "python", "--seed 1")
+    out = tmp_path / "sweep"
+    sweep = ["--algos", "td3_qr", "--n-quantiles", "7", "--seeds", "2", *TINY, "--output-dir", out,
+             "--jobs", "1", "--threads", "1", "--python", python, *TINY_SCRIPT_FLAGS]
+    proc = benchmark(*sweep)
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert f"FAILED {failed} (exit 1: error: failure forced by the test)" in proc.stdout
+    assert f"failed: {failed}, log {out / failed / 'run.log'}" in proc.stdout
+    record = json.loads((out / failed / "failed.json").read_text())
+    assert record["exit_code"] == 1 and "error: failure forced by the test" in record["log_tail"]
+    assert "error: failure forced by the test" in (out / failed / "run.log").read_text()
+    assert_complete(out / other)  # started after the failure (one run at a time), and finished
+    # the next sweep tries the failed run again (it fails again), and only it
+    again = benchmark(*sweep)
+    assert again.returncode == 1 and "1 finished already, 1 to run" in again.stdout, again.stdout + again.stderr
+    assert (out / failed / "run.log").read_text().count("error: failure forced by the test") == 2
+
+
+# ---------------------------------------------------------------------------------------------
+# --plot on the tiny sweep
+# ---------------------------------------------------------------------------------------------
+
+
+def read_csv_rows(path: Path) -> list:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_plot_writes_figures_and_tables_that_match_the_runs(tiny_sweep, tmp_path):
+    out = tmp_path / "plots"
+    proc = benchmark("--plot", tiny_sweep["dir"], "--out", out)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    figures = {
+        *(f"{ENV}__{base}__N{n}__fractions.png" for base in ["td3", "sac"] for n in SWEEP_NS),
+        *(f"{ENV}__{algo}__resolutions.png" for algo in SWEEP_ALGOS),
+        *(f"{ENV}__N{n}__td3_vs_sac.png" for n in SWEEP_NS),
+    }
+    assert {p.name for p in out.glob("*.png")} == figures
+    for name in figures:
+        data = (out / name).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000, name
+    assert not (out / "missing.txt").exists() and "incomplete" not in proc.stdout
+
+    # the summary table, from the runs' own files: final and best return, wall time, over seeds
+    rows = read_csv_rows(out / "summary.csv")
+    assert len(rows) == len(SWEEP_ALGOS) * len(SWEEP_NS)
+    markdown = (out / "summary.md").read_text()
+    for row in rows:
+        run_dirs = [tiny_sweep["dir"] / run_name(ENV, row["algo"], row["n_quantiles"], s) for s in SWEEP_SEEDS]
+        returns = [read_eval(d / "eval.csv")[1] for d in run_dirs]
+        wall = [json.loads((d / "summary.json").read_text())["wall_time"] for d in run_dirs]
+        final, best = [r[-1] for r in returns], [max(r) for r in returns]
+        assert row["env"] == ENV and int(row["seeds"]) == len(SWEEP_SEEDS)
+        for key, values in [("final_return", final), ("best_return", best), ("wall_time", wall)]:
+            suffix = "_s" if key == "wall_time" else ""
+            assert float(row[f"{key}_mean{suffix}"]) == pytest.approx(np.mean(values), rel=1e-4, abs=1e-4)
+            assert float(row[f"{key}_std{suffix}"]) == pytest.approx(np.std(values), rel=1e-4, abs=1e-4)
+        assert (f"| {row['algo']} | {row['n_quantiles']} | {len(SWEEP_SEEDS)} | "
+                f"{np.mean(final):.1f} ± {np.std(final):.1f} | {np.mean(best):.1f} ± {np.std(best):.1f} |") in markdown
+
+    # the compute-time table: seconds per 1000 steps, and the ratio to QR (1 for the QR scripts)
+    rows = read_csv_rows(out / "compute_time.csv")
+    assert len(rows) == len(SWEEP_ALGOS) * len(SWEEP_NS)
+    for row in rows:
+        run_dirs = [tiny_sweep["dir"] / run_name(ENV, row["algo"], row["n_quantiles"], s) for s in SWEEP_SEEDS]
+        summaries = [json.loads((d / "summary.json").read_text()) for d in run_dirs]
+        per_1000 = [s["wall_time"] / s["steps"] * 1000 for s in summaries]
+        assert float(row["s_per_1000_steps_mean"]) == pytest.approx(np.mean(per_1000), rel=1e-4)
+        assert float(row["ratio_to_qr"]) == pytest.approx(1.0)
+    assert "| td3_qr |" in (out / "compute_time.md").read_text()
+
+
+def test_plot_of_an_incomplete_sweep_says_what_is_missing(tiny_sweep, tmp_path):
+    sweep = tmp_path / "sweep"
+    shutil.copytree(tiny_sweep["dir"], sweep, ignore=shutil.ignore_patterns("*.pt", "events.*"))
+    gone, unfinished = run_name(ENV, "sac_qr", 51, 2), run_name(ENV, "td3_qr", 7, 1)
+    shutil.rmtree(sweep / gone)
+    (sweep / unfinished / "summary.json").unlink()
+    proc = benchmark("--plot", sweep)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "incomplete sweep: 2 run(s)" in proc.stdout
+    missing = (sweep / "plots" / "missing.txt").read_text().splitlines()
+    assert missing == [f"{unfinished}: unfinished, last evaluation at step {STEPS}", f"{gone}: not started"]
+    seeds = {(r["algo"], r["n_quantiles"]): int(r["seeds"]) for r in read_csv_rows(sweep / "plots" / "summary.csv")}
+    assert seeds[("td3_qr", "7")] == 1 and seeds[("sac_qr", "51")] == 1 and seeds[("sac_qr", "7")] == 2
+    assert (sweep / "plots" / f"{ENV}__sac_qr__resolutions.png").exists()
+
+
+def test_plot_without_finished_runs_is_an_error(tmp_path, assert_error_exit):
+    assert "no finished run" in assert_error_exit(benchmark("--plot", tmp_path), code=2)
+
+
+# ---------------------------------------------------------------------------------------------
+# SLURM: a real single-node cluster on localhost
+# ---------------------------------------------------------------------------------------------
+
+
+def slurm_env() -> dict:
+    env = {**os.environ, "PATH": os.environ.get("PATH", "") + ":/usr/sbin"}
+    local_conf = Path(os.environ.get("BENCH_SLURM_DIR", "/tmp/bench-slurm")) / "slurm.conf"
+    if "SLURM_CONF" not in env and local_conf.exists():
+        env["SLURM_CONF"] = str(local_conf)  # the cluster tests/slurm/start_slurm.sh started
+    return env
+
+
+def slurm_is_up(env) -> bool:
+    try:
+        return subprocess.run(["sinfo", "-h"], env=env, capture_output=True, timeout=10).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+
+
+@pytest.fixture(scope="module")
+def slurm(tmp_path_factory):
+    """The environment for SLURM's commands of a running cluster, started here if need be."""
+    if shutil.which("sbatch") is None:
+        pytest.skip("SLURM is not installed (apt-get install slurm-wlm munge; tests/slurm/start_slurm.sh starts it)")
+    env = slurm_env()
+    started = False
+    if not slurm_is_up(env):
+        if os.geteuid() != 0:
+            pytest.skip("no SLURM cluster is running, and starting one (tests/slurm/start_slurm.sh) needs root")
+        proc = subprocess.run(["bash", str(START_SLURM)], capture_output=True, text=True, timeout=120)
+        if proc.returncode != 0:
+            pytest.skip(f"could not start SLURM with tests/slurm/start_slurm.sh: {proc.stderr.strip()}")
+        env, started = slurm_env(), True
+        if not slurm_is_up(env):
+            pytest.skip("tests/slurm/start_slurm.sh ran, but sinfo does not answer")
+    yield env
+    if started:
+        subprocess.run(["bash", str(START_SLURM), "--stop"], capture_output=True, timeout=60)
+
+
+def squeue(job_id, env) -> list:
+    proc = subprocess.run(["squeue", "-h", "-j", job_id, "-o", "%i %T"], env=env, capture_output=True, text=True)
+    return proc.stdout.split("\n")[:-1] if proc.returncode == 0 else []
+
+
+def test_slurm_array_runs_the_sweep_and_requeued_tasks_resume(slurm, tmp_path):
+    out, steps = tmp_path / "sweep", 400
+    names = [run_name(ENV, "td3_qr", 7, s) for s in [1, 2]]
+    sweep = ["--slurm", "--cpus-per-task", "1", "--algos", "td3_qr", "--n-quantiles", "7", "--seeds", "2",
+             *TINY, "--total-timesteps", steps, "--output-dir", out, *TINY_SCRIPT_FLAGS]
+    proc = benchmark(*sweep, env=slurm)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    job_id = proc.stdout.split("submitted job array ")[1].split(":")[0]
+
+    # requeue task 0 once its run has a checkpoint, as a preemption would: it must resume from it
+    deadline = time.time() + TIMEOUT_S
+    while not (out / names[0] / "checkpoint.pt").exists():
+        assert time.time() < deadline and not (out / names[0] / "summary.json").exists(), "task 0 never checkpointed"
+        time.sleep(0.05)
+    subprocess.run(["scontrol", "requeue", f"{job_id}_0"], env=slurm, check=True, capture_output=True)
+    while squeue(job_id, slurm):
+        assert time.time() < deadline, f"the array did not finish: {squeue(job_id, slurm)}"
+        # a requeued task waits ~2 minutes before it may start again; let it start now
+        subprocess.run(["scontrol", "update", f"JobId={job_id}_0", "StartTime=now"], env=slurm, capture_output=True)
+        time.sleep(1)
+
+    for task, name in enumerate(names):
+        assert_complete(out / name, steps=steps)
+        task_log = (out / "slurm" / f"{job_id}_{task}.out").read_text()
+        assert f"task {task}: {name}" in task_log and f"{name}: finished" in task_log
+    log = (out / names[0] / "run.log").read_text()
+    assert "stopped by the sweep (interrupted)" in log and "resume from checkpoint.pt" in log
+    assert "DUE TO JOB REQUEUE" in (out / "slurm" / f"{job_id}_0.out").read_text()
+
+    # submitting again: everything has finished, nothing is submitted
+    again = benchmark(*sweep, env=slurm)
+    assert again.returncode == 0 and "2 finished already, 0 to submit" in again.stdout, again.stdout + again.stderr
