@@ -1,0 +1,759 @@
+"""SAC with a fully parameterised quantile function critic (FQF: learned fractions), single file.
+
+Method: Grün et al. 2022, "Invariance to Quantile Selection in Distributional Continuous Control";
+critic: Yang et al. 2019 (FQF), on the quantile network of Dabney et al. 2018 (IQN); base
+algorithm: Haarnoja et al. 2018 (SAC, with automatic entropy tuning). Per twin critic, a fraction
+proposal network (FPN) proposes N + 1 fractions 0 = tau_0 < ... < tau_N = 1 for each (s, a); the
+critic predicts the quantile values F^-1(tau_hat_i) at the midpoints tau_hat_i = (tau_i + tau_{i+1}) / 2;
+Q(s, a) = sum_i (tau_{i+1} - tau_i) F^-1(tau_hat_i). The FPN follows the 1-Wasserstein gradient.
+
+    python algos/sac_fqf.py --env HopperBulletEnv-v0 --n-quantiles 7
+
+Choices the paper leaves open, and ours (one line of why each):
+- Twin-critic target: per sample, the critic whose FQF Q is lower supplies all target atoms (its N
+  quantile values): the distributional form of clipped double-Q, so the target stays one distribution.
+- Target fractions: each target critic is evaluated at the fractions its (online) FPN proposes
+  now for (s', a'), from the target critic's features: "current" fractions of the state-action
+  whose distribution the atoms describe. The FQF paper (Algorithm 1) and its common PyTorch port
+  evaluate the target at the fractions of (s, a) instead: with twin critics, each with its own
+  fractions, that costs twice the target evaluations and describes Z(s', a') at (s, a)'s fractions.
+- Target atoms: the N target quantiles, equally weighted in the loss (as FQF; M = N).
+- Critic loss: each critic's quantile Huber loss at its own tau_hat (detached: the FPN learns from
+  the W1 gradient alone), summed over the critics (as SB3 and CleanRL sum the two MSE losses).
+- FPN loss: sum_i dW1/dtau_i * tau_i over the inner fractions (F^-1 detached) minus 0.05 times the
+  entropy of the proposal, summed over the critics; the F^-1 values are those before the step.
+- Proposal floor: p = 0.999 softmax + 0.001 / N, cumulated in float64, end points set to 0 and 1:
+  strictly increasing fractions for any logits (a plain softmax underflows to 0 at large gaps).
+- FPN start: weights 0.01 x nn.Linear's, bias 0 (the common FQF code: xavier, gain 0.01), so the
+  first proposals are nearly equal fractions.
+- Actor objective: maximise min over both critics of the FQF Q - alpha log pi, as SAC; the
+  fractions proposed for (s, pi(s)) are constants of the actor's loss (the FPN input is detached).
+- Quantile network (IQN's): psi(s, a) = tanh(L2(tanh(L1([s, a])))) with L2 of width --embedding-dim
+  (256, the hidden width; the paper's 3136 is the Atari IQN conv-feature size), phi(tau) =
+  ReLU(W cos(pi i tau) + b), i < 64, merged by a Hadamard product right before the last layer
+  (E -> 1): only the embedding and that layer run per fraction, B x N x (64 + 1) x E multiply-adds,
+  four times per update (target, loss, inner fractions, actor): this sets FQF's cost.
+- Hidden width 256: the paper's table prints 265, read as a typo for the usual 256 (--hidden-dim).
+- One learning rate (paper: 5e-4) for critic, actor and entropy coefficient, as SB3 does; the FPN
+  uses RMSprop (alpha 0.95, eps 1e-5, lr 5e-6), the paper's values (torch adds eps outside the root).
+- Actor and critic updated once per environment step, target networks by polyak 0.005 every step,
+  log std clipped to [-20, 2]: SB3's SAC, which the paper's code followed.
+- learning_starts 5000 uniform random steps: fills the buffer with diverse data first (CleanRL's
+  value; SB3 uses 100, which lets early updates overfit a handful of transitions).
+- Default N = 25: between the paper's 7 and 51; its main result is that N barely matters.
+- Evaluation every 5000 steps by default (the paper: every 1000; benchmark.sh passes 1000): five
+  deterministic episodes on Hopper cost about half as much time as 1000 training steps.
+- A time-limit end (truncated) bootstraps from the real final observation; only terminated stops it.
+"""
+
+import csv
+import json
+import math
+import os
+import random
+import sys
+import time
+from dataclasses import asdict, dataclass
+from typing import Optional
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+
+@dataclass
+class Args:
+    env: str = "HopperBulletEnv-v0"
+    """gymnasium id of the environment (Box action space); `module:EnvId` imports module first"""
+    n_quantiles: int = 25
+    """number N of quantiles each critic predicts"""
+    seed: int = 1
+    """seed of the run (python, numpy, torch, environment)"""
+    total_timesteps: int = 1_000_000
+    """environment steps of the whole run"""
+    learning_starts: int = 5000
+    """uniform random steps before learning starts"""
+    buffer_size: int = 1_000_000
+    """replay buffer capacity"""
+    batch_size: int = 256
+    """transitions per update"""
+    gamma: float = 0.99
+    """discount factor"""
+    tau: float = 0.005
+    """polyak coefficient of the target networks"""
+    learning_rate: float = 5e-4
+    """Adam learning rate of critic, actor and entropy coefficient (the paper's SAC-FQF value)"""
+    fpn_learning_rate: float = 5e-6
+    """RMSprop learning rate of the fraction proposal networks (the paper's SAC-FQF value)"""
+    hidden_dim: int = 256
+    """units in each of the two hidden layers of actor and critic"""
+    embedding_dim: int = 256
+    """width E of the critic's second hidden layer, of the fraction embedding and of their product"""
+    n_cosines: int = 64
+    """cosines cos(pi * i * tau), i = 0..n_cosines-1, that embed a fraction"""
+    n_critics: int = 2
+    """number of critics (the paper uses 2)"""
+    kappa: float = 1.0
+    """threshold of the quantile Huber loss"""
+    entropy_coef: float = 0.05
+    """weight of the entropy of the proposed fractions in the FPN's loss (a bonus)"""
+    alpha: float = 0.2
+    """entropy coefficient (its start value when autotuned)"""
+    autotune: bool = True
+    """tune alpha automatically towards the target entropy -dim(A)"""
+    eval_freq: int = 5000
+    """evaluate every this many environment steps"""
+    eval_episodes: int = 5
+    """deterministic episodes per evaluation"""
+    output_dir: str = "runs"
+    """folder that holds the run folders"""
+    run_name: Optional[str] = None
+    """name of this run's folder (default: env__algo__N__seed__time)"""
+    resume: bool = False
+    """continue from the run folder's checkpoint.pt if there is one (needs --run-name)"""
+    checkpoint_freq: int = 50_000
+    """write checkpoint.pt (networks, optimisers, replay buffer, RNG states) every this many steps"""
+    cuda: bool = True
+    """use the GPU when there is one"""
+    threads: int = 0
+    """torch CPU threads (0: torch's default, one per core)"""
+    progress: bool = True
+    """show a progress bar (only when stderr is a terminal)"""
+    log_freq: int = 100
+    """write training scalars and steps/s every this many environment steps"""
+
+
+class UserError(Exception):
+    """A mistake in the input: reported as one line, exit status 2, no traceback."""
+
+
+# ---------------------------------------------------------------------------------------------
+# The math of the method
+# ---------------------------------------------------------------------------------------------
+
+
+FRACTION_FLOOR = 1e-3  # share of the uniform proposal mixed into the FPN's softmax
+
+
+def propose_fractions(logits: torch.Tensor):
+    """The FPN's fractions from its logits (..., N): a softmax, floored, and its cumulative sum.
+
+        p = (1 - eps) * softmax(logits) + eps / N,  eps = FRACTION_FLOOR   (every p_i >= eps / N)
+        tau_0 = 0,  tau_i = p_0 + ... + p_{i-1} (i = 1..N-1),  tau_N = 1
+        H = -sum_i p_i log p_i   (the entropy of the proposal)
+
+    -> taus (..., N+1), entropy (...). A plain softmax underflows to 0 for logit gaps beyond ~100,
+    and a float32 cumsum drifts from 1 by up to N ulps; so the floor keeps every gap >= eps / N,
+    the sum runs in float64 and the end points are set, not summed: 0 = tau_0 < tau_1 < ... <
+    tau_N = 1 holds exactly in float32 for any logits (for N up to 10^4).
+    """
+    n = logits.shape[-1]
+    probs = (1 - FRACTION_FLOOR) * torch.softmax(logits, dim=-1) + FRACTION_FLOOR / n
+    entropy = -(probs * probs.log()).sum(-1)
+    inner = probs[..., :-1].double().cumsum(-1).to(logits.dtype)
+    zeros = torch.zeros_like(logits[..., :1])
+    return torch.cat([zeros, inner, zeros + 1], dim=-1), entropy
+
+
+def midpoint_fractions(taus: torch.Tensor) -> torch.Tensor:
+    """tau_hat_i = (tau_i + tau_{i+1}) / 2, i = 0..N-1: taus (..., N+1) -> (..., N)."""
+    return (taus[..., :-1] + taus[..., 1:]) / 2
+
+
+def fqf_q_value(taus: torch.Tensor, quantiles: torch.Tensor) -> torch.Tensor:
+    """Q of the staircase quantile function, FQF's expectation:
+
+        Q = sum_{i=0}^{N-1} (tau_{i+1} - tau_i) * F^-1(tau_hat_i)
+
+    taus (B, N+1) from 0 to 1, quantiles (B, N) at the midpoints tau_hat -> (B,) (leading dims
+    broadcast: (C, B, N+1), (C, B, N) -> (C, B)).
+    """
+    return ((taus[..., 1:] - taus[..., :-1]) * quantiles).sum(-1)
+
+
+def fraction_gradient(quantiles_at_taus: torch.Tensor, quantiles: torch.Tensor) -> torch.Tensor:
+    """The 1-Wasserstein gradient of the staircase approximation for the inner fractions:
+
+        dW1/dtau_i = 2 F^-1(tau_i) - F^-1(tau_hat_i) - F^-1(tau_hat_{i-1}),  i = 1..N-1
+
+    quantiles_at_taus (B, N-1): F^-1 at tau_1..tau_{N-1}; quantiles (B, N): F^-1 at the midpoints
+    -> (B, N-1) (leading dims broadcast). Detached: the quantile network gets no gradient from it.
+    """
+    return (2 * quantiles_at_taus - quantiles[..., 1:] - quantiles[..., :-1]).detach()
+
+
+def fraction_loss(taus, w1_gradient, entropy, entropy_coef: float) -> torch.Tensor:
+    """The FPN's loss: its gradient w.r.t. each inner fraction is dW1/dtau_i; the entropy is a bonus.
+
+        L = mean over rows of ( sum_{i=1}^{N-1} [dW1/dtau_i] * tau_i  -  entropy_coef * H )
+
+    taus (B, N+1), w1_gradient (B, N-1) (a constant), entropy (B,) -> scalar (leading dims are rows).
+    """
+    return ((w1_gradient.detach() * taus[..., 1:-1]).sum(-1) - entropy_coef * entropy).mean()
+
+
+def cosine_features(taus: torch.Tensor, n_cosines: int) -> torch.Tensor:
+    """The cosine basis of a fraction, IQN's embedding input: cos(pi * i * tau), i = 0..n_cosines-1.
+
+    taus (...) -> (..., n_cosines).
+    """
+    i = torch.arange(n_cosines, device=taus.device, dtype=taus.dtype)
+    return (taus.unsqueeze(-1) * (math.pi * i)).cos_()
+
+
+class _QuantileHuberLoss(torch.autograd.Function):
+    # Autograd through the pairwise (B, N, M) tensors keeps several of them for the backward pass
+    # (measured at B=256, N=M=100, two critics: 96 ms forward+backward); the gradient has a closed
+    # form of size (B, N), computed in the same pass (28 ms).
+    @staticmethod
+    def forward(ctx, quantiles, target, taus, kappa):
+        u = target.unsqueeze(-2) - quantiles.unsqueeze(-1)  # (..., N, M): u_ij = T_j - theta_i
+        taus = taus.unsqueeze(-1)
+        weight = torch.where(u < 0, 1 - taus, taus)  # |tau_i - 1{u_ij < 0}|
+        clipped = u.clamp(-kappa, kappa)
+        # clipped * (u - clipped / 2) is L_kappa(u): u^2/2 where |u| <= kappa, else kappa(|u| - kappa/2)
+        weighted_clip = weight * clipped
+        n_rows = quantiles.numel() // quantiles.shape[-1]
+        scale = 1.0 / (kappa * u.shape[-1] * n_rows)
+        loss = (weighted_clip * (u - 0.5 * clipped)).sum() * scale
+        # d rho / d theta_i = -|tau_i - 1{u < 0}| * clip(u, -kappa, kappa) / kappa
+        ctx.save_for_backward(weighted_clip.sum(-1) * -scale)
+        return loss
+
+    @staticmethod
+    def backward(ctx, grad_output):
+        (grad_quantiles,) = ctx.saved_tensors
+        return grad_output * grad_quantiles, None, None, None
+
+
+def quantile_huber_loss(quantiles, target, taus, kappa: float = 1.0) -> torch.Tensor:
+    """Quantile Huber loss of predictions `quantiles` at fractions `taus` against target atoms.
+
+        u_ij = T_j - theta_i
+        rho_tau(u) = |tau - 1{u < 0}| * L_kappa(u) / kappa,
+        L_kappa(u) = u^2 / 2 if |u| <= kappa else kappa * (|u| - kappa / 2)
+        loss = mean over rows of  sum_i  mean_j  rho_{tau_i}(u_ij)
+
+    quantiles (B, N) (or (..., B, N): every leading dimension counts as a row), taus broadcastable
+    to quantiles' shape, target (B, M) broadcastable likewise; the target is never differentiated.
+    Returns a scalar.
+    """
+    target = target.expand(*quantiles.shape[:-1], target.shape[-1])
+    taus = taus.expand_as(quantiles)
+    return _QuantileHuberLoss.apply(quantiles, target.detach(), taus.detach(), float(kappa))
+
+
+def lower_critic_atoms(quantiles: torch.Tensor, q_values: torch.Tensor) -> torch.Tensor:
+    """Per sample, the atoms of the critic with the lowest Q: distributional clipped double-Q.
+
+        k*(b) = argmin_k Q_k(b),  atoms(b) = Z_{k*(b)}(b)
+
+    quantiles (C, B, N), q_values (C, B) -> (B, N).
+    """
+    best = q_values.argmin(dim=0)  # (B,)
+    return quantiles[best, torch.arange(quantiles.shape[1], device=quantiles.device)]
+
+
+def bellman_target(rewards, terminated, next_atoms, next_log_prob, alpha, gamma: float):
+    """Soft distributional Bellman target, one per target atom:
+
+        T_j = r + gamma * (1 - terminated) * (Z'_j - alpha * log pi(a'|s'))
+
+    rewards (B,), terminated (B,) in {0, 1}, next_atoms (B, M), next_log_prob (B,), alpha scalar
+    -> (B, M). Only `terminated` stops bootstrapping: a time-limit end bootstraps.
+    """
+    soft_atoms = next_atoms - alpha * next_log_prob.unsqueeze(-1)
+    return rewards.unsqueeze(-1) + gamma * (1 - terminated.unsqueeze(-1)) * soft_atoms
+
+
+# ---------------------------------------------------------------------------------------------
+# Networks
+# ---------------------------------------------------------------------------------------------
+
+
+class EnsembleLinear(nn.Module):
+    """n parallel linear layers, applied with one batched matrix product: (n, B, in) -> (n, B, out).
+
+    The twin critics are one module so that each layer is one matmul for both (speed); each member
+    is initialised as nn.Linear would be, independently.
+    """
+
+    def __init__(self, n: int, in_features: int, out_features: int):
+        super().__init__()
+        bound = 1 / math.sqrt(in_features)
+        self.weight = nn.Parameter(torch.empty(n, in_features, out_features).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(n, 1, out_features).uniform_(-bound, bound))
+
+    def forward(self, x):
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class ImplicitQuantileCritics(nn.Module):
+    """n_critics critics, each a quantile function F^-1_c(s, a, tau) at any fractions (IQN's network):
+
+        psi_c(s, a) = tanh(L2_c(tanh(L1_c([s, a]))))            (C, B, E): state-action features
+        phi_c(tau)  = ReLU(W_c cos(pi i tau) + b_c)             (C, B, K, E): fraction embedding
+        F^-1_c(s, a, tau) = w_c . (psi_c(s, a) * phi_c(tau)) + b_c
+    """
+
+    def __init__(self, obs_dim, act_dim, hidden_dim, embedding_dim, n_cosines, n_critics, activation=nn.Tanh):
+        super().__init__()
+        self.n_critics, self.n_cosines = n_critics, n_cosines
+        self.features = nn.Sequential(
+            EnsembleLinear(n_critics, obs_dim + act_dim, hidden_dim),
+            activation(),
+            EnsembleLinear(n_critics, hidden_dim, embedding_dim),
+            activation(),
+        )
+        self.fraction_embedding = nn.Sequential(EnsembleLinear(n_critics, n_cosines, embedding_dim), nn.ReLU(inplace=True))
+        self.out = EnsembleLinear(n_critics, embedding_dim, 1)
+
+    def state_action_features(self, obs, action):
+        """psi_c(s, a) of every critic: (B, obs), (B, act) -> (C, B, E)."""
+        x = torch.cat([obs, action], dim=-1)
+        return self.features(x.expand(self.n_critics, *x.shape))
+
+    def merge(self, features, embedding):
+        """Hadamard merge and output layer, for fractions of each row's own:
+
+            F^-1_c[b, k] = sum_e w_c[e] * psi_c[b, e] * phi_c[b, k, e] + b_c = phi_c[b, k] . (psi_c[b] * w_c) + b_c
+
+        features psi (C, B, E), embedding phi (C, B, K, E) -> (C, B, K); the (C, B, K, E) product
+        is never formed.
+        """
+        scaled = features * self.out.weight.transpose(1, 2)  # (C, B, E) * (C, 1, E)
+        return torch.einsum("cbke,cbe->cbk", embedding, scaled) + self.out.bias
+
+    def forward(self, features, taus):
+        """F^-1_c(s, a, tau) at K fractions per row: features (C, B, E), taus (C, B, K) -> (C, B, K).
+
+        The embedding runs for all B x K fractions, B x K x n_cosines x E multiply-adds: FQF's cost.
+        """
+        cosines = cosine_features(taus, self.n_cosines).flatten(1, 2)  # (C, B * K, n_cosines)
+        embedding = self.fraction_embedding(cosines).unflatten(1, taus.shape[1:])  # (C, B, K, E)
+        return self.merge(features, embedding)
+
+
+class FractionProposals(nn.Module):
+    """One fraction proposal network per critic: a linear layer E -> N on the detached psi_c(s, a)."""
+
+    def __init__(self, embedding_dim, n_quantiles, n_critics):
+        super().__init__()
+        self.logits = EnsembleLinear(n_critics, embedding_dim, n_quantiles)
+        with torch.no_grad():  # start at (nearly) equal fractions, as the FQF code does
+            self.logits.weight.mul_(0.01)
+            self.logits.bias.zero_()
+
+    def forward(self, features):
+        """features (C, B, E) -> taus (C, B, N+1) and the proposals' entropy (C, B)."""
+        return propose_fractions(self.logits(features.detach()))
+
+
+class Actor(nn.Module):
+    """Squashed Gaussian policy in the normalised action box [-1, 1]^A."""
+
+    LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
+
+    def __init__(self, obs_dim, act_dim, hidden_dim, activation=nn.Tanh):
+        super().__init__()
+        self.trunk = nn.Sequential(
+            nn.Linear(obs_dim, hidden_dim), activation(), nn.Linear(hidden_dim, hidden_dim), activation()
+        )
+        self.mean = nn.Linear(hidden_dim, act_dim)
+        self.log_std = nn.Linear(hidden_dim, act_dim)
+
+    def forward(self, obs):
+        """A reparameterised sample a = tanh(mu + sigma * eps) and its log-density: (B, A), (B,)."""
+        h = self.trunk(obs)
+        mean = self.mean(h)
+        log_std = self.log_std(h).clamp(self.LOG_STD_MIN, self.LOG_STD_MAX)
+        eps = torch.randn_like(mean)
+        x = mean + log_std.exp() * eps
+        gaussian_log_prob = -0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
+        # log(1 - tanh(x)^2) in a form that stays finite for large |x|
+        log_det_tanh = 2 * (math.log(2) - x - F.softplus(-2 * x))
+        return torch.tanh(x), (gaussian_log_prob - log_det_tanh).sum(-1)
+
+    def act(self, obs):
+        """The deterministic action tanh(mu), as used in evaluation."""
+        return torch.tanh(self.mean(self.trunk(obs)))
+
+
+# ---------------------------------------------------------------------------------------------
+# Environment, replay buffer, evaluation, outputs
+# ---------------------------------------------------------------------------------------------
+
+
+def make_env(env_id: str) -> gym.Env:
+    """gym.make with the Bullet ids registered; a user mistake becomes a UserError."""
+    import pybullet_envs_gymnasium  # noqa: F401  (registers HopperBulletEnv-v0 and friends)
+
+    try:
+        env = gym.make(env_id)
+    except (gym.error.Error, ImportError, ValueError) as e:
+        raise UserError(f"unknown environment {env_id!r}: {e}") from None
+    space = env.action_space
+    if not isinstance(space, gym.spaces.Box):
+        env.close()
+        raise UserError(f"environment {env_id!r} has a {type(space).__name__} action space; this script needs a Box")
+    if not (np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))):
+        env.close()
+        raise UserError(f"environment {env_id!r} has an unbounded action space; a tanh policy needs finite bounds")
+    if not isinstance(env.observation_space, gym.spaces.Box) or len(env.observation_space.shape) != 1:
+        env.close()
+        raise UserError(f"environment {env_id!r} needs a flat Box observation space, got {env.observation_space}")
+    return gym.wrappers.RecordEpisodeStatistics(env)
+
+
+class ReplayBuffer:
+    """Transitions (s, a, r, s', terminated) on the training device, sampled uniformly."""
+
+    def __init__(self, capacity, obs_dim, act_dim, device):
+        self.capacity, self.size, self.ptr = capacity, 0, 0
+        self.obs = torch.zeros(capacity, obs_dim, device=device)
+        self.next_obs = torch.zeros(capacity, obs_dim, device=device)
+        self.actions = torch.zeros(capacity, act_dim, device=device)
+        self.rewards = torch.zeros(capacity, device=device)
+        self.terminated = torch.zeros(capacity, device=device)
+
+    def add(self, obs, action, reward, next_obs, terminated):
+        i = self.ptr
+        self.obs[i] = torch.as_tensor(obs)
+        self.next_obs[i] = torch.as_tensor(next_obs)
+        self.actions[i] = torch.as_tensor(action)
+        self.rewards[i] = float(reward)
+        self.terminated[i] = float(terminated)
+        self.ptr = (self.ptr + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def state_dict(self):
+        n = self.size
+        return {"ptr": self.ptr, "size": n, "obs": self.obs[:n], "next_obs": self.next_obs[:n],
+                "actions": self.actions[:n], "rewards": self.rewards[:n], "terminated": self.terminated[:n]}
+
+    def load_state_dict(self, state):
+        self.ptr, self.size = state["ptr"], state["size"]
+        for key in ["obs", "next_obs", "actions", "rewards", "terminated"]:
+            getattr(self, key)[: self.size] = state[key]
+
+    def sample(self, batch_size):
+        idx = torch.randint(self.size, (batch_size,), device=self.obs.device)
+        return self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.terminated[idx]
+
+
+def to_env_action(action: np.ndarray, space: gym.spaces.Box) -> np.ndarray:
+    """Map a normalised action in [-1, 1]^A to the environment's box."""
+    return space.low + (action + 1.0) * 0.5 * (space.high - space.low)
+
+
+def evaluate(actor, env, episodes, device):
+    """Mean and std of the return of `episodes` deterministic episodes."""
+    returns = []
+    for _ in range(episodes):
+        obs, _ = env.reset()
+        done, total = False, 0.0
+        while not done:
+            with torch.no_grad():
+                action = actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)).cpu().numpy()
+            obs, reward, terminated, truncated, _ = env.step(to_env_action(action, env.action_space))
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    return float(np.mean(returns)), float(np.std(returns))
+
+
+def save_atomic(obj, path):
+    """torch.save to a temporary file, then rename: a kill during the save keeps the old file."""
+    tmp = f"{path}.tmp"
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def rng_state() -> dict:
+    """Python, numpy and torch random states, in types that torch.load(weights_only=True) accepts."""
+    np_state = np.random.get_state()
+    return {"python": random.getstate(), "numpy_key": torch.from_numpy(np_state[1].copy()),
+            "numpy_rest": list(np_state[2:]), "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
+
+
+def set_rng_state(state: dict):
+    random.setstate(state["python"])
+    np.random.set_state(("MT19937", state["numpy_key"].numpy(), *state["numpy_rest"]))
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def check_args(args: Args):
+    positive = ["n_quantiles", "total_timesteps", "buffer_size", "batch_size", "hidden_dim", "n_critics",
+                "eval_freq", "eval_episodes", "log_freq", "checkpoint_freq", "embedding_dim", "n_cosines"]
+    for name in positive:
+        if getattr(args, name) < 1:
+            raise UserError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+    if args.learning_starts < 0 or args.threads < 0:
+        raise UserError("--learning-starts and --threads must not be negative")
+    if not 0.0 <= args.gamma <= 1.0:
+        raise UserError(f"--gamma must lie in [0, 1], got {args.gamma}")
+    if not 0.0 < args.tau <= 1.0:
+        raise UserError(f"--tau must lie in (0, 1], got {args.tau}")
+    for name in ["learning_rate", "kappa", "fpn_learning_rate"]:
+        if not getattr(args, name) > 0:
+            raise UserError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
+    if args.alpha < 0:
+        raise UserError(f"--alpha must not be negative, got {args.alpha}")
+    if args.entropy_coef < 0:
+        raise UserError(f"--entropy-coef must not be negative, got {args.entropy_coef}")
+    if args.resume and not args.run_name:
+        raise UserError("--resume needs --run-name: the folder to continue")
+
+
+def open_run_dir(args: Args, algo: str) -> str:
+    name = args.run_name or f"{args.env.replace(':', '_').replace('/', '_')}__{algo}__N{args.n_quantiles}__s{args.seed}__{int(time.time())}"
+    run_dir = os.path.join(args.output_dir, name)
+    try:
+        os.makedirs(run_dir, exist_ok=True)
+        probe = os.path.join(run_dir, ".write_test")
+        with open(probe, "w"):
+            pass
+        os.remove(probe)
+    except OSError as e:
+        raise UserError(f"cannot write the output folder {run_dir!r}: {e.strerror}") from None
+    return run_dir
+
+
+# ---------------------------------------------------------------------------------------------
+# Training
+# ---------------------------------------------------------------------------------------------
+
+
+def train(args: Args) -> dict:
+    """One whole run. Returns the final evaluation and where the outputs are."""
+    algo = os.path.basename(__file__)[: -len(".py")]
+    check_args(args)
+    env, eval_env = make_env(args.env), make_env(args.env)
+    run_dir = open_run_dir(args, algo)
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    actor = Actor(obs_dim, act_dim, args.hidden_dim).to(device)
+    critic_dims = (obs_dim, act_dim, args.hidden_dim, args.embedding_dim, args.n_cosines, args.n_critics)
+    critic = ImplicitQuantileCritics(*critic_dims).to(device)
+    critic_target = ImplicitQuantileCritics(*critic_dims).to(device)
+    critic_target.load_state_dict(critic.state_dict())
+    critic_target.requires_grad_(False)
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.learning_rate)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
+    fpn = FractionProposals(args.embedding_dim, args.n_quantiles, args.n_critics).to(device)
+    fpn_opt = torch.optim.RMSprop(fpn.parameters(), lr=args.fpn_learning_rate, alpha=0.95, eps=1e-5)
+    target_entropy = -float(act_dim)
+    log_alpha = torch.tensor(math.log(args.alpha) if args.alpha > 0 else -30.0, device=device, requires_grad=True)
+    alpha_opt = torch.optim.Adam([log_alpha], lr=args.learning_rate)
+    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
+
+    modules = {"actor": actor, "critic": critic, "critic_target": critic_target,
+               "actor_opt": actor_opt, "critic_opt": critic_opt, "rb": rb}
+    modules["alpha_opt"] = alpha_opt
+    modules["fpn"], modules["fpn_opt"] = fpn, fpn_opt
+
+    def save_checkpoint(step, elapsed):
+        state = {key: m.state_dict() for key, m in modules.items()}
+        save_atomic({**state, "log_alpha": log_alpha.detach(), "step": step, "elapsed": elapsed, "rng": rng_state()}, ckpt_path)
+
+    ckpt_path = os.path.join(run_dir, "checkpoint.pt")
+    start_step, elapsed = 0, 0.0
+    summary_path = os.path.join(run_dir, "summary.json")
+    if args.resume and os.path.exists(summary_path):
+        with open(summary_path) as f:
+            return json.load(f)  # finished already: nothing to do
+    if args.resume and os.path.exists(ckpt_path):
+        ckpt = torch.load(ckpt_path, map_location=device, weights_only=True)
+        for key, m in modules.items():
+            m.load_state_dict(ckpt[key])
+        with torch.no_grad():
+            log_alpha.copy_(ckpt["log_alpha"])
+        start_step, elapsed = ckpt["step"], ckpt["elapsed"]
+        set_rng_state(ckpt["rng"])
+
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump({**asdict(args), "algo": algo, "device": str(device)}, f, indent=2)
+    eval_path = os.path.join(run_dir, "eval.csv")
+    kept_rows = []
+    if start_step and os.path.exists(eval_path):
+        with open(eval_path, newline="") as f:
+            kept_rows = [row for row in csv.reader(f)][1:]
+        kept_rows = [row for row in kept_rows if row and int(row[0]) <= start_step]
+    # purge_step hides TensorBoard events a killed run wrote after its checkpoint
+    writer = SummaryWriter(run_dir, purge_step=start_step + 1 if start_step else None)
+    eval_file = open(eval_path, "w", newline="")
+    eval_csv = csv.writer(eval_file)
+    eval_csv.writerows([["step", "mean_return", "std_return", "wall_time"], *kept_rows])
+    eval_file.flush()
+
+    fractions = None  # the last batch's proposed fractions, for the histogram at each evaluation
+
+    def update(step):
+        nonlocal fractions
+        obs, actions, rewards, next_obs, terminated = rb.sample(args.batch_size)
+        alpha = log_alpha.exp().detach()
+        with torch.no_grad():
+            next_actions, next_log_prob = actor(next_obs)
+            # each target critic at the fractions its FPN proposes for (s', a')
+            next_features = critic_target.state_action_features(next_obs, next_actions)  # (C, B, E)
+            next_taus, _ = fpn(next_features)  # (C, B, N+1)
+            next_quantiles = critic_target(next_features, midpoint_fractions(next_taus))  # (C, B, N)
+            next_atoms = lower_critic_atoms(next_quantiles, fqf_q_value(next_taus, next_quantiles))
+            target = bellman_target(rewards, terminated, next_atoms, next_log_prob, alpha, args.gamma)
+        features = critic.state_action_features(obs, actions)  # (C, B, E)
+        taus, entropy = fpn(features)  # (C, B, N+1), (C, B); the FPN sees the features detached
+        tau_hats = midpoint_fractions(taus).detach()
+        quantiles = critic(features, tau_hats)  # (C, B, N)
+        # the sum over critics of each critic's loss: the function averages over its leading dims
+        critic_loss = quantile_huber_loss(quantiles, target, tau_hats, args.kappa) * args.n_critics
+        with torch.no_grad():  # F^-1 at the inner fractions: only the FPN's gradient needs them
+            quantiles_at_taus = critic(features, taus[..., 1:-1])  # (C, B, N-1)
+        w1_gradient = fraction_gradient(quantiles_at_taus, quantiles)
+        frac_loss = fraction_loss(taus, w1_gradient, entropy, args.entropy_coef) * args.n_critics
+        critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        critic_opt.step()
+        fpn_opt.zero_grad(set_to_none=True)
+        frac_loss.backward()
+        fpn_opt.step()
+        fractions = taus[..., 1:-1].detach()
+
+        # the critic is a constant of the actor's loss: skip its weight gradients
+        critic.requires_grad_(False)
+        pi_actions, log_prob = actor(obs)
+        pi_features = critic.state_action_features(obs, pi_actions)
+        with torch.no_grad():  # the fractions are constants of the actor's loss
+            pi_taus, _ = fpn(pi_features)
+        q_pi = fqf_q_value(pi_taus, critic(pi_features, midpoint_fractions(pi_taus))).min(dim=0).values  # (B,)
+        actor_loss = (alpha * log_prob - q_pi).mean()
+        actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        actor_opt.step()
+        critic.requires_grad_(True)
+
+        alpha_loss = None
+        if args.autotune:
+            alpha_loss = -(log_alpha * (log_prob.detach() + target_entropy)).mean()
+            alpha_opt.zero_grad(set_to_none=True)
+            alpha_loss.backward()
+            alpha_opt.step()
+
+        with torch.no_grad():
+            for p_target, p in zip(critic_target.parameters(), critic.parameters()):
+                p_target.lerp_(p, args.tau)
+
+        if not (torch.isfinite(critic_loss) and torch.isfinite(actor_loss) and torch.isfinite(frac_loss)):
+            raise FloatingPointError(f"non-finite loss at step {step}: critic {critic_loss.item()}, actor {actor_loss.item()}, "
+                                     f"fraction {frac_loss.item()}")
+        if step % args.log_freq == 0:
+            writer.add_scalar("losses/critic_loss", critic_loss.item(), step)
+            writer.add_scalar("losses/actor_loss", actor_loss.item(), step)
+            writer.add_scalar("values/q_mean", fqf_q_value(taus, quantiles).mean().item(), step)
+            writer.add_scalar("losses/fraction_loss", frac_loss.item(), step)
+            writer.add_scalar("values/fraction_entropy", entropy.mean().item(), step)
+            writer.add_scalar("losses/alpha", alpha.item(), step)
+            if alpha_loss is not None:
+                writer.add_scalar("losses/alpha_loss", alpha_loss.item(), step)
+
+    def save_model(path):
+        save_atomic({
+            "algo": algo, "obs_dim": obs_dim, "act_dim": act_dim, "hidden_dim": args.hidden_dim,
+            "n_quantiles": args.n_quantiles, "n_critics": args.n_critics,
+            "embedding_dim": args.embedding_dim, "n_cosines": args.n_cosines,
+            "action_low": env.action_space.low.tolist(), "action_high": env.action_space.high.tolist(),
+            "actor": actor.state_dict(), "critic": critic.state_dict(), "fpn": fpn.state_dict(),
+        }, path)
+
+    # a resumed run starts a new episode: the simulator's state is not in the checkpoint
+    eval_env.reset(seed=args.seed + 10_000 + start_step)
+    obs, _ = env.reset(seed=args.seed + start_step)
+    last_eval = (float(kept_rows[-1][1]), float(kept_rows[-1][2])) if kept_rows else (float("nan"), float("nan"))
+    start = time.time() - elapsed
+    bar = tqdm(total=args.total_timesteps, initial=start_step, unit="step", dynamic_ncols=True,
+               disable=not (args.progress and sys.stderr.isatty()))
+    try:
+        for step in range(start_step + 1, args.total_timesteps + 1):
+            if step <= args.learning_starts:
+                action = np.random.uniform(-1.0, 1.0, act_dim).astype(np.float32)
+            else:
+                with torch.no_grad():
+                    action, _ = actor(torch.as_tensor(obs, dtype=torch.float32, device=device).unsqueeze(0))
+                action = action[0].cpu().numpy()
+            next_obs, reward, terminated, truncated, info = env.step(to_env_action(action, env.action_space))
+            # next_obs is the true successor also at a time limit: a single env does not autoreset
+            rb.add(obs, action, reward, next_obs, terminated)
+            obs = next_obs
+            if terminated or truncated:
+                writer.add_scalar("charts/episodic_return", info["episode"]["r"], step)
+                writer.add_scalar("charts/episodic_length", info["episode"]["l"], step)
+                obs, _ = env.reset()
+
+            if step > args.learning_starts:
+                update(step)
+
+            if step % args.eval_freq == 0 or step == args.total_timesteps:
+                last_eval = evaluate(actor, eval_env, args.eval_episodes, device)
+                eval_csv.writerow([step, f"{last_eval[0]:.4f}", f"{last_eval[1]:.4f}", f"{time.time() - start:.2f}"])
+                eval_file.flush()
+                writer.add_scalar("eval/mean_return", last_eval[0], step)
+                writer.add_scalar("eval/std_return", last_eval[1], step)
+                if fractions is not None and fractions.numel():
+                    writer.add_histogram("values/fractions", fractions.cpu(), step)
+                save_model(os.path.join(run_dir, "model.pt"))
+                bar.set_postfix(eval=f"{last_eval[0]:.1f}")
+            if step % args.log_freq == 0:
+                writer.add_scalar("charts/SPS", step / (time.time() - start), step)
+            if step % args.checkpoint_freq == 0 and step < args.total_timesteps:
+                save_checkpoint(step, time.time() - start)
+            bar.update(1)
+    finally:
+        bar.close()
+        writer.close()
+        eval_file.close()
+        env.close()
+        eval_env.close()
+    summary = {"final_mean_return": last_eval[0], "final_std_return": last_eval[1], "run_dir": run_dir,
+               "steps": args.total_timesteps, "wall_time": time.time() - start, "algo": algo, "env": args.env,
+               "n_quantiles": args.n_quantiles, "seed": args.seed}
+    with open(summary_path, "w") as f:
+        json.dump(summary, f, indent=2)
+    if os.path.exists(ckpt_path):
+        os.remove(ckpt_path)  # finished: model.pt and the logs are what stays (a full buffer is GBs)
+    return summary
+
+
+def main():
+    args = tyro.cli(Args)
+    try:
+        result = train(args)
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except FloatingPointError as e:
+        print(f"error: {e}; the outputs written so far are kept", file=sys.stderr)
+        sys.exit(1)
+    except KeyboardInterrupt:
+        print("interrupted: the outputs written so far are kept; --resume continues from the last checkpoint",
+              file=sys.stderr)
+        sys.exit(130)
+    print(f"final evaluation: {result['final_mean_return']:.2f} +- {result['final_std_return']:.2f}; "
+          f"outputs in {result['run_dir']}")
+
+
+if __name__ == "__main__":
+    main()
