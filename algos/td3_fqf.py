@@ -644,7 +644,8 @@ def train(args: Args) -> dict:
                     p_target.lerp_(p, args.tau)
 
         if not (torch.isfinite(critic_loss) and (actor_loss is None or torch.isfinite(actor_loss)) and torch.isfinite(frac_loss)):
-            raise FloatingPointError(f"non-finite loss at step {step}: critic {critic_loss.item()}, actor {actor_loss}, "
+            raise FloatingPointError(f"non-finite loss at step {step}: critic {critic_loss.item()}, "
+                                     f"actor {None if actor_loss is None else actor_loss.item()}, "
                                      f"fraction {frac_loss.item()}")
         if step % args.log_freq == 0:
             writer.add_scalar("losses/critic_loss", critic_loss.item(), step)
