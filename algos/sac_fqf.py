@@ -120,6 +120,8 @@ class Args:
     """write checkpoint.pt (networks, optimisers, replay buffer, RNG states) every this many steps"""
     cuda: bool = True
     """use the GPU when there is one"""
+    compile: bool = True
+    """torch.compile the quantile Huber loss and the per-fraction critic (a one-off 20-60 s, then faster steps)"""
     threads: int = 0
     """torch CPU threads (0: torch's default, one per core)"""
     progress: bool = True
@@ -206,32 +208,42 @@ def cosine_features(taus: torch.Tensor, n_cosines: int) -> torch.Tensor:
     return (taus.unsqueeze(-1) * (math.pi * i)).cos_()
 
 
+def quantile_huber_terms(quantiles, target, taus, kappa: float):
+    """The value of `quantile_huber_loss` and its gradient w.r.t. the quantiles, in one pass:
+
+        d loss / d theta_i = -sum_j |tau_i - 1{u_ij < 0}| * clip(u_ij, -kappa, kappa) / (kappa * M * rows)
+
+    quantiles (..., N), target (..., M), taus (..., N) with the same leading dims -> (scalar, (..., N)).
+    Plain tensor code: under --compile, inductor fuses the pairwise (..., N, M) terms into one loop.
+    """
+    u = target.unsqueeze(-2) - quantiles.unsqueeze(-1)  # (..., N, M): u_ij = T_j - theta_i
+    weight = torch.where(u < 0, 1 - taus.unsqueeze(-1), taus.unsqueeze(-1))  # |tau_i - 1{u_ij < 0}|
+    clipped = u.clamp(-kappa, kappa)
+    # clipped * (u - clipped / 2) is L_kappa(u): u^2/2 where |u| <= kappa, else kappa(|u| - kappa/2)
+    weighted_clip = weight * clipped
+    n_rows = quantiles.numel() // quantiles.shape[-1]
+    scale = 1.0 / (kappa * u.shape[-1] * n_rows)
+    loss = (weighted_clip * (u - 0.5 * clipped)).sum() * scale
+    return loss, weighted_clip.sum(-1) * -scale
+
+
 class _QuantileHuberLoss(torch.autograd.Function):
     # Autograd through the pairwise (B, N, M) tensors keeps several of them for the backward pass
     # (measured at B=256, N=M=100, two critics: 96 ms forward+backward); the gradient has a closed
-    # form of size (B, N), computed in the same pass (28 ms).
+    # form of size (B, N), computed in the same pass (28 ms; 2 ms under --compile).
     @staticmethod
-    def forward(ctx, quantiles, target, taus, kappa):
-        u = target.unsqueeze(-2) - quantiles.unsqueeze(-1)  # (..., N, M): u_ij = T_j - theta_i
-        taus = taus.unsqueeze(-1)
-        weight = torch.where(u < 0, 1 - taus, taus)  # |tau_i - 1{u_ij < 0}|
-        clipped = u.clamp(-kappa, kappa)
-        # clipped * (u - clipped / 2) is L_kappa(u): u^2/2 where |u| <= kappa, else kappa(|u| - kappa/2)
-        weighted_clip = weight * clipped
-        n_rows = quantiles.numel() // quantiles.shape[-1]
-        scale = 1.0 / (kappa * u.shape[-1] * n_rows)
-        loss = (weighted_clip * (u - 0.5 * clipped)).sum() * scale
-        # d rho / d theta_i = -|tau_i - 1{u < 0}| * clip(u, -kappa, kappa) / kappa
-        ctx.save_for_backward(weighted_clip.sum(-1) * -scale)
+    def forward(ctx, quantiles, target, taus, kappa, terms):
+        loss, grad_quantiles = terms(quantiles, target, taus, kappa)
+        ctx.save_for_backward(grad_quantiles)
         return loss
 
     @staticmethod
     def backward(ctx, grad_output):
         (grad_quantiles,) = ctx.saved_tensors
-        return grad_output * grad_quantiles, None, None, None
+        return grad_output * grad_quantiles, None, None, None, None
 
 
-def quantile_huber_loss(quantiles, target, taus, kappa: float = 1.0) -> torch.Tensor:
+def quantile_huber_loss(quantiles, target, taus, kappa: float = 1.0, terms=quantile_huber_terms) -> torch.Tensor:
     """Quantile Huber loss of predictions `quantiles` at fractions `taus` against target atoms.
 
         u_ij = T_j - theta_i
@@ -241,11 +253,11 @@ def quantile_huber_loss(quantiles, target, taus, kappa: float = 1.0) -> torch.Te
 
     quantiles (B, N) (or (..., B, N): every leading dimension counts as a row), taus broadcastable
     to quantiles' shape, target (B, M) broadcastable likewise; the target is never differentiated.
-    Returns a scalar.
+    `terms` computes value and gradient (quantile_huber_terms, or its compiled form). Returns a scalar.
     """
     target = target.expand(*quantiles.shape[:-1], target.shape[-1])
     taus = taus.expand_as(quantiles)
-    return _QuantileHuberLoss.apply(quantiles, target.detach(), taus.detach(), float(kappa))
+    return _QuantileHuberLoss.apply(quantiles, target.detach(), taus.detach(), float(kappa), terms)
 
 
 def lower_critic_atoms(quantiles: torch.Tensor, q_values: torch.Tensor) -> torch.Tensor:
@@ -323,11 +335,11 @@ class ImplicitQuantileCritics(nn.Module):
 
             F^-1_c[b, k] = sum_e w_c[e] * psi_c[b, e] * phi_c[b, k, e] + b_c = phi_c[b, k] . (psi_c[b] * w_c) + b_c
 
-        features psi (C, B, E), embedding phi (C, B, K, E) -> (C, B, K); the (C, B, K, E) product
-        is never formed.
+        features psi (C, B, E), embedding phi (C, B, K, E) -> (C, B, K).
         """
         scaled = features * self.out.weight.transpose(1, 2)  # (C, B, E) * (C, 1, E)
-        return torch.einsum("cbke,cbe->cbk", embedding, scaled) + self.out.bias
+        # a product and a sum, not einsum: its B x C matrix-vector products (bmm) took 1.4x as long
+        return (embedding * scaled.unsqueeze(2)).sum(-1) + self.out.bias
 
     def forward(self, features, taus):
         """F^-1_c(s, a, tau) at K fractions per row: features (C, B, E), taus (C, B, K) -> (C, B, K).
@@ -467,6 +479,27 @@ def evaluate(actor, env, episodes, device):
     return float(np.mean(returns)), float(np.std(returns))
 
 
+def maybe_compile(fn, enabled: bool):
+    """torch.compile(fn) if enabled; should compiling fail (no C++ compiler, say), fn itself, with a warning."""
+    if not enabled:
+        return fn
+    compiled = torch.compile(fn, dynamic=False)
+
+    def call(*args):
+        nonlocal compiled
+        try:
+            return compiled(*args)
+        except Exception as e:  # a failure of fn itself raises again from the eager call below
+            if compiled is fn:
+                raise
+            print(f"warning: --compile failed ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
+                  "running without it", file=sys.stderr)
+            compiled = fn
+            return fn(*args)
+
+    return call
+
+
 def save_atomic(obj, path):
     """torch.save to a temporary file, then rename: a kill during the save keeps the old file."""
     tmp = f"{path}.tmp"
@@ -545,6 +578,8 @@ def train(args: Args) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+    # inductor fuses the loss's pairwise (B, N, M) terms into one loop: README, Speed, has the gain
+    huber_terms = maybe_compile(quantile_huber_terms, args.compile)
 
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     actor = Actor(obs_dim, act_dim, args.hidden_dim).to(device)
@@ -553,6 +588,8 @@ def train(args: Args) -> dict:
     critic_target = ImplicitQuantileCritics(*critic_dims).to(device)
     critic_target.load_state_dict(critic.state_dict())
     critic_target.requires_grad_(False)
+    # the per-fraction embedding sets FQF's cost; inductor fuses its ReLU, product and sum
+    critic_quantiles, target_quantiles = maybe_compile(critic, args.compile), maybe_compile(critic_target, args.compile)
     actor_opt = torch.optim.Adam(actor.parameters(), lr=args.learning_rate)
     critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
     fpn = FractionProposals(args.embedding_dim, args.n_quantiles, args.n_critics).to(device)
@@ -612,17 +649,17 @@ def train(args: Args) -> dict:
             # each target critic at the fractions its FPN proposes for (s', a')
             next_features = critic_target.state_action_features(next_obs, next_actions)  # (C, B, E)
             next_taus, _ = fpn(next_features)  # (C, B, N+1)
-            next_quantiles = critic_target(next_features, midpoint_fractions(next_taus))  # (C, B, N)
+            next_quantiles = target_quantiles(next_features, midpoint_fractions(next_taus))  # (C, B, N)
             next_atoms = lower_critic_atoms(next_quantiles, fqf_q_value(next_taus, next_quantiles))
             target = bellman_target(rewards, terminated, next_atoms, next_log_prob, alpha, args.gamma)
         features = critic.state_action_features(obs, actions)  # (C, B, E)
         taus, entropy = fpn(features)  # (C, B, N+1), (C, B); the FPN sees the features detached
         tau_hats = midpoint_fractions(taus).detach()
-        quantiles = critic(features, tau_hats)  # (C, B, N)
+        quantiles = critic_quantiles(features, tau_hats)  # (C, B, N)
         # the sum over critics of each critic's loss: the function averages over its leading dims
-        critic_loss = quantile_huber_loss(quantiles, target, tau_hats, args.kappa) * args.n_critics
+        critic_loss = quantile_huber_loss(quantiles, target, tau_hats, args.kappa, huber_terms) * args.n_critics
         with torch.no_grad():  # F^-1 at the inner fractions: only the FPN's gradient needs them
-            quantiles_at_taus = critic(features, taus[..., 1:-1])  # (C, B, N-1)
+            quantiles_at_taus = critic_quantiles(features, taus[..., 1:-1])  # (C, B, N-1)
         w1_gradient = fraction_gradient(quantiles_at_taus, quantiles)
         frac_loss = fraction_loss(taus, w1_gradient, entropy, args.entropy_coef) * args.n_critics
         critic_opt.zero_grad(set_to_none=True)
@@ -639,7 +676,7 @@ def train(args: Args) -> dict:
         pi_features = critic.state_action_features(obs, pi_actions)
         with torch.no_grad():  # the fractions are constants of the actor's loss
             pi_taus, _ = fpn(pi_features)
-        q_pi = fqf_q_value(pi_taus, critic(pi_features, midpoint_fractions(pi_taus))).min(dim=0).values  # (B,)
+        q_pi = fqf_q_value(pi_taus, critic_quantiles(pi_features, midpoint_fractions(pi_taus))).min(dim=0).values  # (B,)
         actor_loss = (alpha * log_prob - q_pi).mean()
         actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()

@@ -92,6 +92,8 @@ class Args:
     """write checkpoint.pt (networks, optimisers, replay buffer, RNG states) every this many steps"""
     cuda: bool = True
     """use the GPU when there is one"""
+    compile: bool = True
+    """torch.compile the quantile Huber loss (a one-off 20-60 s, then faster steps)"""
     threads: int = 0
     """torch CPU threads (0: torch's default, one per core)"""
     progress: bool = True
@@ -115,32 +117,42 @@ def fixed_fractions(n_quantiles: int, device=None) -> torch.Tensor:
     return (2 * i + 1) / (2 * n_quantiles)
 
 
+def quantile_huber_terms(quantiles, target, taus, kappa: float):
+    """The value of `quantile_huber_loss` and its gradient w.r.t. the quantiles, in one pass:
+
+        d loss / d theta_i = -sum_j |tau_i - 1{u_ij < 0}| * clip(u_ij, -kappa, kappa) / (kappa * M * rows)
+
+    quantiles (..., N), target (..., M), taus (..., N) with the same leading dims -> (scalar, (..., N)).
+    Plain tensor code: under --compile, inductor fuses the pairwise (..., N, M) terms into one loop.
+    """
+    u = target.unsqueeze(-2) - quantiles.unsqueeze(-1)  # (..., N, M): u_ij = T_j - theta_i
+    weight = torch.where(u < 0, 1 - taus.unsqueeze(-1), taus.unsqueeze(-1))  # |tau_i - 1{u_ij < 0}|
+    clipped = u.clamp(-kappa, kappa)
+    # clipped * (u - clipped / 2) is L_kappa(u): u^2/2 where |u| <= kappa, else kappa(|u| - kappa/2)
+    weighted_clip = weight * clipped
+    n_rows = quantiles.numel() // quantiles.shape[-1]
+    scale = 1.0 / (kappa * u.shape[-1] * n_rows)
+    loss = (weighted_clip * (u - 0.5 * clipped)).sum() * scale
+    return loss, weighted_clip.sum(-1) * -scale
+
+
 class _QuantileHuberLoss(torch.autograd.Function):
     # Autograd through the pairwise (B, N, M) tensors keeps several of them for the backward pass
     # (measured at B=256, N=M=100, two critics: 96 ms forward+backward); the gradient has a closed
-    # form of size (B, N), computed in the same pass (28 ms).
+    # form of size (B, N), computed in the same pass (28 ms; 2 ms under --compile).
     @staticmethod
-    def forward(ctx, quantiles, target, taus, kappa):
-        u = target.unsqueeze(-2) - quantiles.unsqueeze(-1)  # (..., N, M): u_ij = T_j - theta_i
-        taus = taus.unsqueeze(-1)
-        weight = torch.where(u < 0, 1 - taus, taus)  # |tau_i - 1{u_ij < 0}|
-        clipped = u.clamp(-kappa, kappa)
-        # clipped * (u - clipped / 2) is L_kappa(u): u^2/2 where |u| <= kappa, else kappa(|u| - kappa/2)
-        weighted_clip = weight * clipped
-        n_rows = quantiles.numel() // quantiles.shape[-1]
-        scale = 1.0 / (kappa * u.shape[-1] * n_rows)
-        loss = (weighted_clip * (u - 0.5 * clipped)).sum() * scale
-        # d rho / d theta_i = -|tau_i - 1{u < 0}| * clip(u, -kappa, kappa) / kappa
-        ctx.save_for_backward(weighted_clip.sum(-1) * -scale)
+    def forward(ctx, quantiles, target, taus, kappa, terms):
+        loss, grad_quantiles = terms(quantiles, target, taus, kappa)
+        ctx.save_for_backward(grad_quantiles)
         return loss
 
     @staticmethod
     def backward(ctx, grad_output):
         (grad_quantiles,) = ctx.saved_tensors
-        return grad_output * grad_quantiles, None, None, None
+        return grad_output * grad_quantiles, None, None, None, None
 
 
-def quantile_huber_loss(quantiles, target, taus, kappa: float = 1.0) -> torch.Tensor:
+def quantile_huber_loss(quantiles, target, taus, kappa: float = 1.0, terms=quantile_huber_terms) -> torch.Tensor:
     """Quantile Huber loss of predictions `quantiles` at fractions `taus` against target atoms.
 
         u_ij = T_j - theta_i
@@ -150,11 +162,11 @@ def quantile_huber_loss(quantiles, target, taus, kappa: float = 1.0) -> torch.Te
 
     quantiles (B, N) (or (..., B, N): every leading dimension counts as a row), taus broadcastable
     to quantiles' shape, target (B, M) broadcastable likewise; the target is never differentiated.
-    Returns a scalar.
+    `terms` computes value and gradient (quantile_huber_terms, or its compiled form). Returns a scalar.
     """
     target = target.expand(*quantiles.shape[:-1], target.shape[-1])
     taus = taus.expand_as(quantiles)
-    return _QuantileHuberLoss.apply(quantiles, target.detach(), taus.detach(), float(kappa))
+    return _QuantileHuberLoss.apply(quantiles, target.detach(), taus.detach(), float(kappa), terms)
 
 
 def lower_critic_atoms(quantiles: torch.Tensor, q_values: torch.Tensor) -> torch.Tensor:
@@ -334,6 +346,27 @@ def evaluate(actor, env, episodes, device):
     return float(np.mean(returns)), float(np.std(returns))
 
 
+def maybe_compile(fn, enabled: bool):
+    """torch.compile(fn) if enabled; should compiling fail (no C++ compiler, say), fn itself, with a warning."""
+    if not enabled:
+        return fn
+    compiled = torch.compile(fn, dynamic=False)
+
+    def call(*args):
+        nonlocal compiled
+        try:
+            return compiled(*args)
+        except Exception as e:  # a failure of fn itself raises again from the eager call below
+            if compiled is fn:
+                raise
+            print(f"warning: --compile failed ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
+                  "running without it", file=sys.stderr)
+            compiled = fn
+            return fn(*args)
+
+    return call
+
+
 def save_atomic(obj, path):
     """torch.save to a temporary file, then rename: a kill during the save keeps the old file."""
     tmp = f"{path}.tmp"
@@ -410,6 +443,8 @@ def train(args: Args) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+    # inductor fuses the loss's pairwise (B, N, M) terms into one loop: README, Speed, has the gain
+    huber_terms = maybe_compile(quantile_huber_terms, args.compile)
 
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     actor = Actor(obs_dim, act_dim, args.hidden_dim).to(device)
@@ -473,7 +508,7 @@ def train(args: Args) -> dict:
             target = bellman_target(rewards, terminated, next_atoms, next_log_prob, alpha, args.gamma)
         quantiles = critic(obs, actions)  # (C, B, N)
         # the sum over critics of each critic's loss: the function averages over its leading dims
-        critic_loss = quantile_huber_loss(quantiles, target, taus, args.kappa) * args.n_critics
+        critic_loss = quantile_huber_loss(quantiles, target, taus, args.kappa, huber_terms) * args.n_critics
         critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         critic_opt.step()

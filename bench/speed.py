@@ -21,7 +21,7 @@ ALGOS = ["td3_qr", "td3_iqn", "td3_fqf", "sac_qr", "sac_iqn", "sac_fqf"]
 
 
 def sps_between(run_dir: str, first: int, last: int) -> float:
-    """Steps/s between two steps, from the cumulative charts/SPS the scripts log every 1000 steps."""
+    """Steps/s between two steps, from the cumulative charts/SPS the scripts log every 100 steps."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     acc = EventAccumulator(run_dir, size_guidance={"scalars": 0})
@@ -36,7 +36,7 @@ def time_script(algo, env, n, learning_starts, warmup, measure, extra):
         first = learning_starts + warmup
         last = first + measure
         cmd = [sys.executable, os.path.join(ROOT, "algos", f"{algo}.py"), "--env", env, "--n-quantiles", str(n),
-               "--total-timesteps", str(last + 1000), "--learning-starts", str(learning_starts),
+               "--total-timesteps", str(last + 1), "--learning-starts", str(learning_starts),
                "--eval-freq", str(10**9), "--eval-episodes", "1", "--no-progress", "--output-dir", tmp,
                "--run-name", "speed", *extra]
         proc = subprocess.run(cmd, capture_output=True, text=True)
@@ -87,14 +87,14 @@ def main():
     p.add_argument("--algos", default=" ".join(ALGOS))
     p.add_argument("--n-quantiles", default="7 51 100")
     p.add_argument("--learning-starts", type=int, default=1000)
-    p.add_argument("--warmup", type=int, default=1000, help="updates before the measurement (a multiple of 1000)")
-    p.add_argument("--measure", type=int, default=2000, help="steps measured (a multiple of 1000)")
+    p.add_argument("--warmup", type=int, default=1000, help="updates before the measurement (with --learning-starts, a multiple of 100)")
+    p.add_argument("--measure", type=int, default=2000, help="steps measured (a multiple of 100)")
     p.add_argument("--peers", action="store_true", help="also time SB3 SAC/TD3 and sb3-contrib TQC")
     p.add_argument("--peer-measure", type=int, default=300, help="steps measured for the peers")
     p.add_argument("--output", help="also write the Markdown table to this file")
     args, extra = p.parse_known_args()
-    if (args.learning_starts + args.warmup) % 1000 or args.measure % 1000:
-        p.error("--learning-starts + --warmup and --measure must be multiples of 1000 (the SPS logging interval)")
+    if (args.learning_starts + args.warmup) % 100 or args.measure % 100:
+        p.error("--learning-starts + --warmup and --measure must be multiples of 100 (the SPS logging interval)")
     ns = [int(n) for n in args.n_quantiles.split()]
     algos = args.algos.split()
     rows = {}

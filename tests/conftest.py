@@ -27,14 +27,14 @@ QR_ALGOS = [name for name in ALGOS if name.endswith("_qr")]  # the ones with fix
 # Tiny but complete runs: every part of the loop (random steps, updates, logging, evaluation,
 # saving) runs in a few seconds on one core.
 TINY = dict(hidden_dim=32, batch_size=32, learning_starts=50, eval_episodes=1, n_quantiles=5,
-            threads=1, progress=False, seed=3)
+            threads=1, progress=False, seed=3, compile=False)
 
 # End-to-end runs, one per (script, env), shared by all tests of tests/test_end_to_end.py.
 # Pendulum runs 1000 steps: five time-limit episode ends (every 200 steps); total_timesteps is not
-# a multiple of eval_freq on purpose.
+# a multiple of eval_freq on purpose. The Hopper runs take the default --compile path.
 E2E_ENVS = {
     "Pendulum-v1": dict(total_timesteps=1000, eval_freq=300),
-    "HopperBulletEnv-v0": dict(total_timesteps=300, eval_freq=120),
+    "HopperBulletEnv-v0": dict(total_timesteps=300, eval_freq=120, compile=True),
 }
 SUBPROCESS_TIMEOUT_S = 300
 

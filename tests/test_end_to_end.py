@@ -105,3 +105,14 @@ def test_model_loads_and_acts(e2e_run):
     assert torch.isfinite(batch).all()
     assert (batch.abs() <= 1.0).all()
     torch.testing.assert_close(batch[0], one)  # deterministic
+
+
+def test_same_seed_same_run(e2e_run, run_script, read_eval_csv, tmp_path):
+    # a second run with the same flags, seed included, evaluates and learns exactly the same
+    proc = run_script(e2e_run.name, **dict(e2e_run.args, output_dir=str(tmp_path)))
+    assert proc.returncode == 0, proc.stderr
+    rows = [read_eval_csv(d / "eval.csv")[1] for d in [e2e_run.run_dir, tmp_path / "fixed"]]
+    assert [row[:3] for row in rows[1]] == [row[:3] for row in rows[0]]  # all but wall_time
+    models = [torch.load(d / "model.pt", weights_only=True) for d in [e2e_run.run_dir, tmp_path / "fixed"]]
+    for key, value in models[0]["actor"].items():
+        assert torch.equal(models[1]["actor"][key], value), key

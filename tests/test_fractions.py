@@ -295,3 +295,30 @@ def test_trained_fractions_beat_equal_fractions(name):
     # the heavy right tail pulls the fractions towards 1: the widest steps are at the left
     widths = taus[1:] - taus[:-1]
     assert widths[0] > widths[-1]
+
+
+@pytest.mark.parametrize("name", FQF_NAMES)
+def test_fqf_critic_is_its_formula_compiled_or_not(name):
+    """F^-1_c(s, a, tau) = w_c . (psi_c(s, a) * ReLU(W_c cos(pi i tau) + b_c)) + b_c, written out
+    per critic with nn.functional; the critic under --compile gives the same values and gradients."""
+    m = load_algo(name)
+    torch.manual_seed(0)
+    critic = m.ImplicitQuantileCritics(obs_dim=3, act_dim=2, hidden_dim=8, embedding_dim=6, n_cosines=5, n_critics=2)
+    obs, action = torch.randn(4, 3), torch.randn(4, 2)
+    taus = torch.rand(2, 4, 7)
+    features = critic.state_action_features(obs, action)
+    expected = torch.stack([
+        (features[c].unsqueeze(1) * torch.relu(m.cosine_features(taus[c], 5) @ critic.fraction_embedding[0].weight[c]
+                                               + critic.fraction_embedding[0].bias[c])) @ critic.out.weight[c][:, 0]
+        + critic.out.bias[c, 0, 0]
+        for c in range(2)])
+    torch.testing.assert_close(critic(features, taus), expected)
+
+    results = []
+    for quantile_fn in [critic, m.maybe_compile(critic, True)]:
+        critic.zero_grad()
+        out = quantile_fn(critic.state_action_features(obs, action), taus)
+        (out * torch.linspace(-1, 1, out.numel()).view_as(out)).sum().backward()
+        results.append([out.detach()] + [p.grad.clone() for p in critic.parameters()])
+    for compiled, eager in zip(results[1], results[0]):
+        torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-6)

@@ -175,3 +175,37 @@ def test_fixed_fractions(qr_algo, n):
     assert taus.shape == (n,)
     expected = (2 * np.arange(n) + 1) / (2 * n)
     np.testing.assert_allclose(taus.double().numpy(), expected, rtol=0, atol=1e-7)
+
+
+def test_compiled_loss_matches_eager(algo):
+    # --compile must not change what is computed: the compiled value and gradient equal the eager
+    # ones to float32 rounding (the sums may run in another order)
+    quantiles, target, taus = (x.float() for x in random_case(batch=16, n=9, m=9, leading=(2,), seed=4))
+    compiled = algo.maybe_compile(algo.quantile_huber_terms, True)
+    for kappa in [0.5, 1.0]:
+        values = []
+        for terms in [algo.quantile_huber_terms, compiled]:
+            q = quantiles.clone().requires_grad_(True)
+            loss = algo.quantile_huber_loss(q, target, taus, kappa, terms)
+            loss.backward()
+            values.append((loss.detach(), q.grad))
+        torch.testing.assert_close(values[1][0], values[0][0], rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(values[1][1], values[0][1], rtol=1e-5, atol=1e-7)
+
+
+def test_compile_failure_falls_back_to_eager(algo, monkeypatch, capsys):
+    def broken_compile(fn, **kwargs):
+        def fail(*args):
+            raise RuntimeError("no C++ compiler found\nsecond line")
+        return fail
+
+    monkeypatch.setattr(algo.torch, "compile", broken_compile)
+    terms = algo.maybe_compile(algo.quantile_huber_terms, True)
+    quantiles, target, taus = random_case()
+    for _ in range(2):  # warns once, then stays eager
+        loss, grad = terms(quantiles, target, taus, 1.0)
+    expected = algo.quantile_huber_terms(quantiles, target, taus, 1.0)
+    assert loss.item() == expected[0].item()
+    torch.testing.assert_close(grad, expected[1])
+    err = capsys.readouterr().err
+    assert err.count("warning: --compile failed (RuntimeError: no C++ compiler found)") == 1, err
