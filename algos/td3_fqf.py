@@ -48,6 +48,7 @@ Choices the paper leaves open, and ours (one line of why each):
 - A time-limit end (truncated) bootstraps from the real final observation; only terminated stops it.
 """
 
+import contextlib
 import csv
 import json
 import math
@@ -562,8 +563,13 @@ def train(args: Args) -> dict:
     """One whole run. Returns the final evaluation and where the outputs are."""
     algo = os.path.basename(__file__)[: -len(".py")]
     check_args(args)
-    env, eval_env = make_env(args.env), make_env(args.env)
-    run_dir = open_run_dir(args, algo)
+    run_dir = open_run_dir(args, algo)  # first: a Bullet env prints a banner on stderr, before any later error
+    try:
+        env, eval_env = make_env(args.env), make_env(args.env)
+    except UserError:
+        with contextlib.suppress(OSError):  # the fresh folder is empty: a rejected run leaves none
+            os.rmdir(run_dir)
+        raise
 
     random.seed(args.seed)
     np.random.seed(args.seed)

@@ -33,10 +33,12 @@ def test_bad_input(algo, quick, case, run_script, assert_error_exit, tmp_path):
     assert not any(tmp_path.iterdir()), "a rejected run must not leave a run folder"
 
 
-def test_unwritable_output_dir(algo, quick, run_script, assert_error_exit, tmp_path):
+@pytest.mark.parametrize("env_id", ["Pendulum-v1", "HopperBulletEnv-v0"])
+def test_unwritable_output_dir(algo, quick, env_id, run_script, assert_error_exit, tmp_path):
+    # with a Bullet env too: its banner on stderr must not come before the one-line error
     regular_file = tmp_path / "a_file"
     regular_file.write_text("not a folder")
-    proc = run_script(algo, **dict(quick, output_dir=str(regular_file / "runs")))
+    proc = run_script(algo, **dict(quick, env=env_id, output_dir=str(regular_file / "runs")))
     line = assert_error_exit(proc)
     assert "a_file" in line, line
     assert regular_file.read_text() == "not a folder"
