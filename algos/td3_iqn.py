@@ -605,12 +605,15 @@ def train(args: Args) -> dict:
             writer.add_scalar("values/q_mean", quantiles.mean().item(), step)
 
     def save_model(path):
+        def cpu(module):  # a model trained on a GPU loads on a machine without one
+            return {k: v.detach().cpu() for k, v in module.state_dict().items()}
+
         save_atomic({
-            "algo": algo, "obs_dim": obs_dim, "act_dim": act_dim, "hidden_dim": args.hidden_dim,
+            "algo": algo, "env": args.env, "obs_dim": obs_dim, "act_dim": act_dim, "hidden_dim": args.hidden_dim,
             "n_quantiles": args.n_quantiles, "n_critics": args.n_critics,
             "embedding_dim": args.embedding_dim, "n_cosines": args.n_cosines,
             "action_low": env.action_space.low.tolist(), "action_high": env.action_space.high.tolist(),
-            "actor": actor.state_dict(), "critic": critic.state_dict(),
+            "actor": cpu(actor), "critic": cpu(critic),
         }, path)
 
     # a resumed run starts a new episode: the simulator's state is not in the checkpoint
