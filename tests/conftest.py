@@ -110,6 +110,19 @@ def run_script():
 
 
 @pytest.fixture(scope="session")
+def run_evaluate():
+    """run_evaluate(*argv) runs `python algos/evaluate.py *argv` as run_script runs a script."""
+
+    def run(*argv):
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT), *filter(None, [env.get("PYTHONPATH")])])
+        return subprocess.run([sys.executable, str(REPO_ROOT / "algos" / "evaluate.py"), *map(str, argv)],
+                              cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT_S)
+
+    return run
+
+
+@pytest.fixture(scope="session")
 def assert_error_exit():
     """assert_error_exit(proc, code=None): the process failed with exactly one line on stderr,
     starting with 'error:', and no traceback. Returns that line."""

@@ -1,0 +1,227 @@
+"""Watch and reuse a trained agent: K deterministic episodes of a run's model.pt, optionally as MP4.
+
+    python algos/evaluate.py runs/<run> --episodes 5
+    python algos/evaluate.py runs/<run>/model.pt --video videos/
+
+RUN is a run folder (it holds model.pt and config.json) or a model.pt. The actor is rebuilt with
+the `Actor` class of the script that trained it (model.pt names it: "algo"), imported from
+algos/<algo>.py, so no network is copied here; the environment is that script's `make_env`, the
+actions its `actor.act` and `to_env_action`, the episodes those of its `evaluate` (deterministic,
+until terminated or truncated). The environment id is config.json's when the folder has one, else
+model.pt's.
+
+Seeds: the script's train() resets its evaluation environment once, with seed + 10000, before
+training, and then evaluates with unseeded resets. This script does the same with --seed S (reset
+once with S + 10000, then K unseeded episodes); the default S is the run's own --seed (config.json,
+else 1, the scripts' default). So the default episodes are those of the run's first evaluation:
+for a run whose only evaluation was its last one, the return printed here is the one eval.csv's
+last row holds (computed on the CPU; a GPU-trained run's eval.csv came from GPU arithmetic, which
+--cuda repeats).
+
+Video: --video DIR writes one MP4 per episode (<algo>-episode-<i>.mp4, one frame after the reset
+and one per step) with gymnasium's RecordVideo on an environment made with render_mode="rgb_array"
+(PyBullet renders with its CPU renderer, headless). The scripts' make_env takes no render mode, so
+with --video the environment is checked by make_env and then made again here with the render mode
+and the same RecordEpisodeStatistics wrapper. RecordVideo writes with moviepy, which writes through
+imageio-ffmpeg: its PyPI wheel carries a static ffmpeg binary, so no system ffmpeg is needed
+(requirements.txt pins moviepy 2.2.1, the release gymnasium 1.4's RecordVideo is written against;
+it caps pillow below 12, hence pillow 11.3.0). Pendulum-v1 and the other classic-control tasks
+render with pygame, which is not a requirement: pip install pygame to record them.
+
+Bad input (no model.pt, a corrupt one, an unknown algorithm, --episodes below 1) stops with one line
+`error: ...` on stderr and exit status 2.
+"""
+
+import argparse
+import importlib.util
+import json
+import math
+import re
+import sys
+import warnings
+from pathlib import Path
+
+ALGOS_DIR = Path(__file__).resolve().parent
+EVAL_SEED_OFFSET = 10_000  # train(): eval_env.reset(seed=args.seed + 10_000 + start_step)
+DEFAULT_RUN_SEED = 1  # the scripts' Args.seed
+MODEL_KEYS = ["algo", "env", "obs_dim", "act_dim", "hidden_dim", "actor"]
+
+
+class UserError(Exception):
+    """A mistake in the input: reported as one line, exit status 2, no traceback."""
+
+
+class OneLineParser(argparse.ArgumentParser):
+    def error(self, message):  # argparse's usage + error would be two lines
+        raise UserError(message)
+
+
+def parse_args(argv):
+    p = OneLineParser(prog="evaluate.py", description=__doc__.split("\n")[0],
+                      formatter_class=argparse.RawDescriptionHelpFormatter,
+                      epilog="Seeds: " + __doc__.split("Seeds: ")[1].split("\n\n")[0].replace("\n", " "))
+    p.add_argument("run", metavar="RUN", help="a run folder (with model.pt) or a model.pt file")
+    p.add_argument("--episodes", type=int, default=5, help="deterministic episodes (default: 5)")
+    p.add_argument("--video", metavar="DIR", help="record each episode as DIR/<algo>-episode-<i>.mp4")
+    p.add_argument("--seed", type=int, default=None,
+                   help="the evaluation environment is reset once with SEED + 10000 before the episodes, "
+                        "as train() does; default: the run's --seed (config.json), which gives the "
+                        "episodes of the run's first evaluation")
+    p.add_argument("--cuda", action=argparse.BooleanOptionalAction, default=False,
+                   help="act on the GPU when there is one (default: off; one observation at a time is "
+                        "faster on the CPU)")
+    args = p.parse_args(argv)
+    if args.episodes < 1:
+        raise UserError(f"--episodes must be at least 1, got {args.episodes}")
+    return args
+
+
+def find_model(run: str):
+    """(model.pt path, config.json contents or None) of RUN."""
+    path = Path(run)
+    if path.is_dir():
+        model_path = path / "model.pt"
+        if not model_path.is_file():
+            raise UserError(f"{str(path)!r} holds no model.pt (a run writes it at its first evaluation)")
+    elif path.is_file():
+        model_path = path
+    else:
+        raise UserError(f"no such run folder or model file: {run!r}")
+    config_path = model_path.parent / "config.json"
+    config = None
+    if config_path.is_file():
+        try:
+            with open(config_path) as f:
+                config = json.load(f)
+        except (OSError, ValueError) as e:
+            raise UserError(f"cannot read {str(config_path)!r}: {e}") from None
+    return model_path, config
+
+
+def load_model(model_path: Path) -> dict:
+    import torch
+
+    try:
+        model = torch.load(model_path, map_location="cpu", weights_only=True)
+    except Exception as e:  # a truncated or foreign file fails in zipfile, pickle or torch, each its own way
+        first = str(e).splitlines()[0][:160] if str(e).strip() else ""
+        raise UserError(f"cannot load {str(model_path)!r}, not a model.pt of these scripts or a damaged one "
+                        f"({type(e).__name__}: {first})") from None
+    if not isinstance(model, dict) or any(key not in model for key in MODEL_KEYS):
+        have = sorted(model) if isinstance(model, dict) else type(model).__name__
+        raise UserError(f"{str(model_path)!r} is not a model.pt of these scripts: it needs the keys "
+                        f"{', '.join(MODEL_KEYS)}; it has {have}")
+    return model
+
+
+def load_script(algo):
+    """algos/<algo>.py as a module (its run is under __main__, so importing it trains nothing)."""
+    path = ALGOS_DIR / f"{algo}.py"
+    if not isinstance(algo, str) or not re.fullmatch(r"[a-z0-9_]+", algo) or algo == "evaluate" or not path.is_file():
+        known = sorted(p.stem for p in ALGOS_DIR.glob("*.py") if p.stem != "evaluate")
+        raise UserError(f"unknown algorithm {algo!r} in model.pt: no algos/{algo}.py (known: {', '.join(known)})")
+    spec = importlib.util.spec_from_file_location(f"algos_{algo}", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up here
+    spec.loader.exec_module(module)
+    for name in ["Actor", "make_env", "to_env_action"]:
+        if not hasattr(module, name):
+            raise UserError(f"algos/{algo}.py has no {name}: it is not one of the training scripts")
+    return module
+
+
+def make_env(script, env_id: str, video_dir):
+    """The script's make_env; with a video folder the same environment rendering rgb_array frames."""
+    import gymnasium as gym
+
+    try:
+        env = script.make_env(env_id)
+    except script.UserError as e:
+        raise UserError(str(e)) from None
+    if video_dir is None:
+        return env
+    env.close()
+    # make_env has no render_mode parameter: its checks passed on this id, so only the rendering differs
+    return gym.wrappers.RecordEpisodeStatistics(gym.make(env_id, render_mode="rgb_array"))
+
+
+def run_episodes(script, actor, env, episodes: int, seed: int, device, video_dir=None, algo=""):
+    """[(return, length)] of `episodes` deterministic episodes after one reset with seed + 10000."""
+    import gymnasium as gym
+    import torch
+
+    env.reset(seed=seed + EVAL_SEED_OFFSET)  # train()'s one seeded reset, then unseeded ones
+    if video_dir is not None:
+        # wrapped after the seeded reset, so that reset is no 1-frame video of its own
+        env = gym.wrappers.RecordVideo(env, str(video_dir), episode_trigger=lambda episode: True, name_prefix=algo)
+    results = []
+    try:
+        for _ in range(episodes):
+            obs, _ = env.reset()
+            done, total, length = False, 0.0, 0
+            while not done:
+                with torch.no_grad():
+                    action = actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)).cpu().numpy()
+                obs, reward, terminated, truncated, _ = env.step(script.to_env_action(action, env.action_space))
+                total += float(reward)
+                length += 1
+                done = terminated or truncated
+            results.append((total, length))
+    except gym.error.DependencyNotInstalled as e:
+        with warnings.catch_warnings():  # RecordVideo's 'zero frames' warning would be a second line
+            warnings.simplefilter("ignore")
+            env.close()
+        raise UserError(f"--video cannot render this environment: {str(e).splitlines()[0]}") from None
+    env.close()  # RecordVideo writes the last episode's file here
+    return results
+
+
+def main(argv=None) -> int:
+    try:
+        args = parse_args(sys.argv[1:] if argv is None else argv)
+        model_path, config = find_model(args.run)
+        model = load_model(model_path)
+        algo = model["algo"]
+        script = load_script(algo)
+        env_id = (config or {}).get("env") or model["env"]
+        seed = args.seed if args.seed is not None else int((config or {}).get("seed", DEFAULT_RUN_SEED))
+
+        import torch
+
+        device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+        # train() builds Actor(obs_dim, act_dim, hidden_dim) with the script's default activation
+        actor = script.Actor(model["obs_dim"], model["act_dim"], model["hidden_dim"])
+        try:
+            actor.load_state_dict(model["actor"])
+        except (RuntimeError, TypeError, AttributeError) as e:
+            raise UserError(f"the actor in {str(model_path)!r} does not fit {algo}'s Actor: "
+                            f"{str(e).splitlines()[0][:200]}") from None
+        actor.to(device).eval()
+
+        video_dir = Path(args.video) if args.video else None
+        env = make_env(script, env_id, video_dir)
+        if env.observation_space.shape != (model["obs_dim"],) or env.action_space.shape != (model["act_dim"],):
+            env.close()
+            raise UserError(f"{env_id} has observations {env.observation_space.shape} and actions "
+                            f"{env.action_space.shape}; the model was trained on {model['obs_dim']} and {model['act_dim']}")
+        results = run_episodes(script, actor, env, args.episodes, seed, device, video_dir, algo)
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+    for i, (total, length) in enumerate(results):
+        print(f"episode {i}: return {total:.4f}, length {length}")
+    returns = [total for total, _ in results]
+    mean = sum(returns) / len(returns)
+    std = math.sqrt(sum((r - mean) ** 2 for r in returns) / len(returns))  # ddof=0, as eval.csv's np.std
+    print(f"{algo} on {env_id}, seed {seed}: mean return over {len(returns)} episodes {mean:.4f} +- {std:.4f}")
+    if video_dir is not None:
+        print(f"videos in {video_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
