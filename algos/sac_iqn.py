@@ -16,9 +16,15 @@ Choices the paper leaves open, and ours (one line of why each):
   (--n-target-quantiles, 0 meaning "same as N", like --threads 0), so one flag sets the resolution.
 - Actor's Q: the mean over K fresh fractions, K = N by default (--n-policy-quantiles; IQN used 32):
   one flag sets the resolution of the whole method.
-- One set of fractions per forward pass, shared by all rows of the batch and by both critics: the
-  embedding then costs N x 64 x E instead of B x N x 64 x E, the loss stays an unbiased estimate of
-  the same expected loss, and both critics are compared at the same fractions, like for like.
+- Fractions per row, as IQN (--fraction-sampling pool, the default): every pass draws a fresh
+  stratified pool of P = 1024 fractions (k + U_k) / P, embeds it once, and each row keeps its own N
+  of them, drawn uniformly with replacement: each fraction is U(0, 1), and what the rows share (the
+  pool) is nearly uniform, so the batch average reduces the fractions' noise as per-row IQN does
+  (README, "Sampled fractions per row": gradient variance 1.0-1.1x exact per-row, against 40-200x
+  for one set shared by the batch). The quantiles at all P pool fractions are one (C, B, E) x (C, E, P)
+  matmul per critic pass, independent of N. `per-row` (IQN exactly: B x N embeddings) and
+  `shared` (one set for the whole batch, this project's first version) stay for comparison.
+- Both critics see the same fractions in each row: their atoms are compared like for like.
 - Sampled fractions are clamped into [eps, 1 - eps] (eps = 2^-23): torch.rand can return exactly 0.
 - Merge: the features psi(s, a) (the second hidden layer's output, width E) times the fraction
   embedding phi(tau), element-wise, right before the linear output layer (E -> 1) (IQN merges one
@@ -50,7 +56,7 @@ import random
 import sys
 import time
 from dataclasses import asdict, dataclass
-from typing import Optional
+from typing import Literal, Optional
 
 import gymnasium as gym
 import numpy as np
@@ -72,6 +78,11 @@ class Args:
     """number N' of fresh fractions the target critic is evaluated at (0: same as --n-quantiles)"""
     n_policy_quantiles: int = 0
     """number K of fresh fractions the actor's Q is the mean over (0: same as --n-quantiles)"""
+    fraction_sampling: Literal["pool", "per-row", "shared"] = "pool"
+    """how rows get their fractions: pool (each row its own N of a fresh stratified pool), per-row
+    (each row N of its own, IQN exactly, costly), shared (one set for the whole batch)"""
+    fraction_pool: int = 1024
+    """size P of the stratified pool of --fraction-sampling pool"""
     seed: int = 1
     """seed of the run (python, numpy, torch, environment)"""
     total_timesteps: int = 1_000_000
@@ -135,14 +146,49 @@ class UserError(Exception):
 # ---------------------------------------------------------------------------------------------
 
 
-def sample_fractions(n: int, device=None) -> torch.Tensor:
-    """n fractions tau ~ U(0, 1), strictly inside (0, 1): shape (n,).
+def sample_fractions(n: int, device=None, rows: Optional[int] = None) -> torch.Tensor:
+    """n fractions tau ~ U(0, 1), strictly inside (0, 1): shape (n,), or (rows, n) all independent.
 
     torch.rand draws from [0, 1); the clamp to [eps, 1 - eps] keeps an exact 0 (and a 1 on devices
     whose generator rounds up) out, at a bias far below float32's resolution of the mean.
     """
     eps = torch.finfo(torch.float32).eps
-    return torch.rand(n, device=device).clamp_(eps, 1 - eps)
+    return torch.rand(n if rows is None else (rows, n), device=device).clamp_(eps, 1 - eps)
+
+
+def stratified_pool(pool_size: int, device=None) -> torch.Tensor:
+    """A fresh pool of P fractions, one in each of P equal strata:
+
+        p_k = (k + U_k) / P,  U_k ~ U(0, 1),  k = 0..P-1                        -> (P,)
+
+    An index k drawn uniformly gives p_k ~ U(0, 1); the pool covers (0, 1) evenly, so the rows that
+    draw from it share an almost uniform set, not one random set as with shared fractions.
+    """
+    return (torch.arange(pool_size, device=device) + sample_fractions(pool_size, device)) / pool_size
+
+
+def draw_fractions(scheme: str, rows: int, n: int, pool_size: int, device=None):
+    """The fractions of one critic pass over a batch of `rows`, as (taus, index) for the critic:
+
+        pool     taus = stratified_pool(P) (P,), index (rows, n) iid uniform over 0..P-1:
+                 row b is at taus[index[b]], n fractions of its own, each U(0, 1)
+        per-row  taus (rows, n) iid U(0, 1), index None: IQN exactly (rows x n embeddings)
+        shared   taus (n,) iid U(0, 1), index None: one set for every row
+
+    Every critic of the pass uses the same fractions (the critics are compared like for like).
+    """
+    if scheme == "pool":
+        taus = stratified_pool(pool_size, device)
+        return taus, torch.randint(pool_size, (rows, n), device=device)
+    if scheme == "per-row":
+        return sample_fractions(n, device, rows), None
+    return sample_fractions(n, device), None
+
+
+def row_fractions(taus: torch.Tensor, index: Optional[torch.Tensor]) -> torch.Tensor:
+    """Each row's fractions, for the loss: taus[index] (rows, n) from a pool; else taus itself
+    ((rows, n) per row, or (n,) shared, which broadcasts over the rows)."""
+    return taus if index is None else taus[index]
 
 
 def cosine_features(taus: torch.Tensor, n_cosines: int) -> torch.Tensor:
@@ -272,7 +318,7 @@ class ImplicitQuantileCritics(nn.Module):
         self.out = EnsembleLinear(n_critics, embedding_dim, 1)
 
     def merge(self, features, embedding):
-        """Hadamard merge and output layer in one batched matmul:
+        """Hadamard merge and output layer, for fractions shared by the rows, in one batched matmul:
 
             Z_c[b, n] = sum_e w_c[e] * psi_c[b, e] * phi_c[n, e] + b_c  =  ((psi_c * w_c) @ phi_c^T)[b, n] + b_c
 
@@ -282,13 +328,34 @@ class ImplicitQuantileCritics(nn.Module):
         scaled = features * self.out.weight.transpose(1, 2)  # (C, B, E) * (C, 1, E)
         return torch.baddbmm(self.out.bias, scaled, embedding.transpose(1, 2))
 
-    def forward(self, obs, action, taus):
-        """obs (B, S), action (B, A), taus (N,) shared by all rows and critics -> (C, B, N)."""
+    def merge_per_row(self, features, embedding):
+        """Hadamard merge and output layer, for fractions of each row's own:
+
+            Z_c[b, n] = sum_e w_c[e] * psi_c[b, e] * phi_c[b, n, e] + b_c
+
+        features psi (C, B, E), embedding phi (C, B, N, E) -> (C, B, N).
+        """
+        scaled = features * self.out.weight.transpose(1, 2)  # (C, B, E) * (C, 1, E)
+        return (embedding * scaled.unsqueeze(2)).sum(-1) + self.out.bias
+
+    def forward(self, obs, action, taus, index=None):
+        """Z_c(s_b, a_b, tau) of every critic c and row b: obs (B, S), action (B, A) -> (C, B, N) at
+
+            taus (N,)                           shared by all rows;
+            taus (P,), index (B, N) into taus   row b at taus[index[b]]: Z at all P fractions is one
+                                                matmul, of which each row keeps its N;
+            taus (B, N)                         each row its own (B x N embeddings).
+        """
         x = torch.cat([obs, action], dim=-1)
         features = self.features(x.expand(self.n_critics, *x.shape))  # (C, B, E)
-        cosines = cosine_features(taus, self.n_cosines)  # (N, n_cosines)
+        cosines = cosine_features(taus, self.n_cosines)  # (N, n_cosines) or (B, N, n_cosines)
+        if taus.dim() == 2:
+            flat = cosines.flatten(0, 1)  # (B * N, n_cosines)
+            embedding = self.fraction_embedding(flat.expand(self.n_critics, *flat.shape))  # (C, B * N, E)
+            return self.merge_per_row(features, embedding.unflatten(1, taus.shape))
         embedding = self.fraction_embedding(cosines.expand(self.n_critics, *cosines.shape))  # (C, N, E)
-        return self.merge(features, embedding)
+        quantiles = self.merge(features, embedding)  # (C, B, N), or (C, B, P) at a pool
+        return quantiles if index is None else quantiles.gather(-1, index.expand(self.n_critics, *index.shape))
 
 
 class Actor(nn.Module):
@@ -468,6 +535,8 @@ def check_args(args: Args):
             raise UserError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if args.alpha < 0:
         raise UserError(f"--alpha must not be negative, got {args.alpha}")
+    if args.fraction_pool < 1:
+        raise UserError(f"--fraction-pool must be at least 1, got {args.fraction_pool}")
     if args.resume and not args.run_name:
         raise UserError("--resume needs --run-name: the folder to continue")
 
@@ -527,6 +596,9 @@ def train(args: Args) -> dict:
     alpha_opt = torch.optim.Adam([log_alpha], lr=args.learning_rate)
     n_target_quantiles = args.n_target_quantiles or args.n_quantiles  # N'
     n_policy_quantiles = args.n_policy_quantiles or args.n_quantiles  # K
+
+    def fractions(n):  # (taus, index) of a fresh draw for one critic pass over a batch (--fraction-sampling)
+        return draw_fractions(args.fraction_sampling, args.batch_size, n, args.fraction_pool, device)
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
 
     modules = {"actor": actor, "critic": critic, "critic_target": critic_target,
@@ -572,14 +644,15 @@ def train(args: Args) -> dict:
         alpha = log_alpha.exp().detach()
         with torch.no_grad():
             next_actions, next_log_prob = actor(next_obs)
-            next_taus = sample_fractions(n_target_quantiles, device)  # (N',) fresh, for the batch and both critics
-            next_quantiles = critic_target(next_obs, next_actions, next_taus)  # (C, B, N')
+            # N' fresh fractions per row, independent of the prediction's; the same for both critics
+            next_quantiles = critic_target(next_obs, next_actions, *fractions(n_target_quantiles))  # (C, B, N')
             next_atoms = lower_critic_atoms(next_quantiles, next_quantiles.mean(-1))
             target = bellman_target(rewards, terminated, next_atoms, next_log_prob, alpha, args.gamma)
-        taus = sample_fractions(args.n_quantiles, device)  # (N,)
-        quantiles = critic(obs, actions, taus)  # (C, B, N)
+        taus, index = fractions(args.n_quantiles)
+        quantiles = critic(obs, actions, taus, index)  # (C, B, N)
         # the sum over critics of each critic's loss: the function averages over its leading dims
-        critic_loss = quantile_huber_loss(quantiles, target, taus, args.kappa, huber_terms) * args.n_critics
+        critic_loss = quantile_huber_loss(quantiles, target, row_fractions(taus, index), args.kappa,
+                                          huber_terms) * args.n_critics
         critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         critic_opt.step()
@@ -587,7 +660,7 @@ def train(args: Args) -> dict:
         # the critic is a constant of the actor's loss: skip its weight gradients
         critic.requires_grad_(False)
         pi_actions, log_prob = actor(obs)
-        q_pi = critic(obs, pi_actions, sample_fractions(n_policy_quantiles, device)).mean(-1).min(dim=0).values  # (B,)
+        q_pi = critic(obs, pi_actions, *fractions(n_policy_quantiles)).mean(-1).min(dim=0).values  # (B,)
         actor_loss = (alpha * log_prob - q_pi).mean()
         actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()

@@ -17,7 +17,12 @@ Choices the paper leaves open, and ours (one line of why each):
   whose distribution the atoms describe. The FQF paper (Algorithm 1) and its common PyTorch port
   evaluate the target at the fractions of (s, a) instead: with twin critics, each with its own
   fractions, that costs twice the target evaluations and describes Z(s', a') at (s, a)'s fractions.
-- Target atoms: the N target quantiles, equally weighted in the loss (as FQF; M = N).
+- Target atoms: the N target quantiles (M = N), equally weighted in the loss by default (as FQF,
+  and as the paper ran it). With unequal fractions equally weighted atoms are not the staircase
+  distribution the target critic describes (a biased target), and each critic is regressed onto the
+  other's levels at its own fractions; `--target-atom-weights width` weights atom j by its step's
+  width tau'_{j+1} - tau'_j instead of 1/N, which makes the target that staircase, whatever
+  fractions either critic uses (README, "Target atom weights").
 - Critic loss: each critic's quantile Huber loss at its own tau_hat (detached: the FPN learns from
   the W1 gradient alone), summed over the critics (as SB3 and CleanRL sum the two MSE losses).
 - FPN loss: sum_i dW1/dtau_i * tau_i over the inner fractions (F^-1 detached) minus 0.05 times the
@@ -57,7 +62,7 @@ import random
 import sys
 import time
 from dataclasses import asdict, dataclass
-from typing import Optional
+from typing import Literal, Optional
 
 import gymnasium as gym
 import numpy as np
@@ -104,6 +109,9 @@ class Args:
     """threshold of the quantile Huber loss"""
     entropy_coef: float = 0.05
     """weight of the entropy of the proposed fractions in the FPN's loss (a bonus)"""
+    target_atom_weights: Literal["equal", "width"] = "equal"
+    """weight of each target atom in the loss: equal (1/N, the published FQF) or width (its step's
+    width tau'_{j+1} - tau'_j: the target is the target critic's staircase distribution)"""
     policy_delay: int = 2
     """update the actor and the target networks every this many critic updates"""
     exploration_noise: float = 0.1
@@ -173,6 +181,11 @@ def midpoint_fractions(taus: torch.Tensor) -> torch.Tensor:
     return (taus[..., :-1] + taus[..., 1:]) / 2
 
 
+def fraction_widths(taus: torch.Tensor) -> torch.Tensor:
+    """The probability of each step of the staircase, tau_{i+1} - tau_i: taus (..., N+1) -> (..., N)."""
+    return taus[..., 1:] - taus[..., :-1]
+
+
 def fqf_q_value(taus: torch.Tensor, quantiles: torch.Tensor) -> torch.Tensor:
     """Q of the staircase quantile function, FQF's expectation:
 
@@ -181,7 +194,7 @@ def fqf_q_value(taus: torch.Tensor, quantiles: torch.Tensor) -> torch.Tensor:
     taus (B, N+1) from 0 to 1, quantiles (B, N) at the midpoints tau_hat -> (B,) (leading dims
     broadcast: (C, B, N+1), (C, B, N) -> (C, B)).
     """
-    return ((taus[..., 1:] - taus[..., :-1]) * quantiles).sum(-1)
+    return (fraction_widths(taus) * quantiles).sum(-1)
 
 
 def fraction_gradient(quantiles_at_taus: torch.Tensor, quantiles: torch.Tensor) -> torch.Tensor:
@@ -214,13 +227,14 @@ def cosine_features(taus: torch.Tensor, n_cosines: int) -> torch.Tensor:
     return (taus.unsqueeze(-1) * (math.pi * i)).cos_()
 
 
-def quantile_huber_terms(quantiles, target, taus, kappa: float):
+def quantile_huber_terms(quantiles, target, taus, kappa: float, target_weights=None):
     """The value of `quantile_huber_loss` and its gradient w.r.t. the quantiles, in one pass:
 
-        d loss / d theta_i = -sum_j |tau_i - 1{u_ij < 0}| * clip(u_ij, -kappa, kappa) / (kappa * M * rows)
+        d loss / d theta_i = -sum_j w_j |tau_i - 1{u_ij < 0}| * clip(u_ij, -kappa, kappa) / (kappa * rows)
 
-    quantiles (..., N), target (..., M), taus (..., N) with the same leading dims -> (scalar, (..., N)).
-    Plain tensor code: under --compile, inductor fuses the pairwise (..., N, M) terms into one loop.
+    with w_j = 1/M, or target_weights (..., M). quantiles (..., N), target (..., M), taus (..., N) with
+    the same leading dims -> (scalar, (..., N)). Plain tensor code: under --compile, inductor fuses
+    the pairwise (..., N, M) terms into one loop.
     """
     u = target.unsqueeze(-2) - quantiles.unsqueeze(-1)  # (..., N, M): u_ij = T_j - theta_i
     weight = torch.where(u < 0, 1 - taus.unsqueeze(-1), taus.unsqueeze(-1))  # |tau_i - 1{u_ij < 0}|
@@ -228,7 +242,11 @@ def quantile_huber_terms(quantiles, target, taus, kappa: float):
     # clipped * (u - clipped / 2) is L_kappa(u): u^2/2 where |u| <= kappa, else kappa(|u| - kappa/2)
     weighted_clip = weight * clipped
     n_rows = quantiles.numel() // quantiles.shape[-1]
-    scale = 1.0 / (kappa * u.shape[-1] * n_rows)
+    if target_weights is None:  # 1/M, folded into the scale (today's numbers, bit for bit)
+        scale = 1.0 / (kappa * u.shape[-1] * n_rows)
+    else:
+        weighted_clip = weighted_clip * target_weights.unsqueeze(-2)
+        scale = 1.0 / (kappa * n_rows)
     loss = (weighted_clip * (u - 0.5 * clipped)).sum() * scale
     return loss, weighted_clip.sum(-1) * -scale
 
@@ -238,32 +256,37 @@ class _QuantileHuberLoss(torch.autograd.Function):
     # (measured at B=256, N=M=100, two critics: 96 ms forward+backward); the gradient has a closed
     # form of size (B, N), computed in the same pass (28 ms; 2 ms under --compile).
     @staticmethod
-    def forward(ctx, quantiles, target, taus, kappa, terms):
-        loss, grad_quantiles = terms(quantiles, target, taus, kappa)
+    def forward(ctx, quantiles, target, taus, kappa, terms, target_weights):
+        loss, grad_quantiles = terms(quantiles, target, taus, kappa, target_weights)
         ctx.save_for_backward(grad_quantiles)
         return loss
 
     @staticmethod
     def backward(ctx, grad_output):
         (grad_quantiles,) = ctx.saved_tensors
-        return grad_output * grad_quantiles, None, None, None, None
+        return grad_output * grad_quantiles, None, None, None, None, None
 
 
-def quantile_huber_loss(quantiles, target, taus, kappa: float = 1.0, terms=quantile_huber_terms) -> torch.Tensor:
+def quantile_huber_loss(quantiles, target, taus, kappa: float = 1.0, terms=quantile_huber_terms,
+                        target_weights=None) -> torch.Tensor:
     """Quantile Huber loss of predictions `quantiles` at fractions `taus` against target atoms.
 
         u_ij = T_j - theta_i
         rho_tau(u) = |tau - 1{u < 0}| * L_kappa(u) / kappa,
         L_kappa(u) = u^2 / 2 if |u| <= kappa else kappa * (|u| - kappa / 2)
-        loss = mean over rows of  sum_i  mean_j  rho_{tau_i}(u_ij)
+        loss = mean over rows of  sum_i  sum_j  w_j rho_{tau_i}(u_ij),   w_j = 1/M (mean_j) by default
 
     quantiles (B, N) (or (..., B, N): every leading dimension counts as a row), taus broadcastable
     to quantiles' shape, target (B, M) broadcastable likewise; the target is never differentiated.
-    `terms` computes value and gradient (quantile_huber_terms, or its compiled form). Returns a scalar.
+    target_weights (B, M), each row summing to 1 (FQF's `width`: the target distribution is then
+    sum_j w_j delta(T_j)); None means 1/M. `terms` computes value and gradient
+    (quantile_huber_terms, or its compiled form). Returns a scalar.
     """
     target = target.expand(*quantiles.shape[:-1], target.shape[-1])
     taus = taus.expand_as(quantiles)
-    return _QuantileHuberLoss.apply(quantiles, target.detach(), taus.detach(), float(kappa), terms)
+    if target_weights is not None:
+        target_weights = target_weights.expand_as(target).detach()
+    return _QuantileHuberLoss.apply(quantiles, target.detach(), taus.detach(), float(kappa), terms, target_weights)
 
 
 def lower_critic_atoms(quantiles: torch.Tensor, q_values: torch.Tensor) -> torch.Tensor:
@@ -648,14 +671,17 @@ def train(args: Args) -> dict:
             next_features = critic_target.state_action_features(next_obs, next_actions)  # (C, B, E)
             next_taus, _ = fpn(next_features)  # (C, B, N+1)
             next_quantiles = target_quantiles(next_features, midpoint_fractions(next_taus))  # (C, B, N)
-            next_atoms = lower_critic_atoms(next_quantiles, fqf_q_value(next_taus, next_quantiles))
+            next_q = fqf_q_value(next_taus, next_quantiles)  # (C, B)
+            next_atoms = lower_critic_atoms(next_quantiles, next_q)
+            # `width`: each atom weighs its step's width, taken from the critic that supplies the atoms
+            atom_weights = lower_critic_atoms(fraction_widths(next_taus), next_q) if args.target_atom_weights == "width" else None
             target = bellman_target(rewards, terminated, next_atoms, args.gamma)
         features = critic.state_action_features(obs, actions)  # (C, B, E)
         taus, entropy = fpn(features)  # (C, B, N+1), (C, B); the FPN sees the features detached
         tau_hats = midpoint_fractions(taus).detach()
         quantiles = critic_quantiles(features, tau_hats)  # (C, B, N)
         # the sum over critics of each critic's loss: the function averages over its leading dims
-        critic_loss = quantile_huber_loss(quantiles, target, tau_hats, args.kappa, huber_terms) * args.n_critics
+        critic_loss = quantile_huber_loss(quantiles, target, tau_hats, args.kappa, huber_terms, atom_weights) * args.n_critics
         with torch.no_grad():  # F^-1 at the inner fractions: only the FPN's gradient needs them
             quantiles_at_taus = critic_quantiles(features, taus[..., 1:-1])  # (C, B, N-1)
         w1_gradient = fraction_gradient(quantiles_at_taus, quantiles)
@@ -697,6 +723,9 @@ def train(args: Args) -> dict:
             writer.add_scalar("values/q_mean", fqf_q_value(taus, quantiles).mean().item(), step)
             writer.add_scalar("losses/fraction_loss", frac_loss.item(), step)
             writer.add_scalar("values/fraction_entropy", entropy.mean().item(), step)
+            # how far the proposals moved from equal fractions: total variation 1/2 sum_i |p_i - 1/N|
+            spread = 0.5 * (fraction_widths(taus.detach()) - 1 / args.n_quantiles).abs().sum(-1).mean()
+            writer.add_scalar("values/fraction_tv_from_uniform", spread.item(), step)
 
     def save_model(path):
         def cpu(module):  # a model trained on a GPU loads on a machine without one

@@ -1,0 +1,278 @@
+"""IQN's --fraction-sampling schemes and FQF's --target-atom-weights (issue 11).
+
+IQN draws its fractions per row: each transition of the batch has N fractions of its own. The
+schemes: `per-row` (exactly that), `pool` (each row its own N of a fresh stratified pool of P,
+the default) and `shared` (one set for the whole batch, kept for comparison).
+FQF's target atoms can weigh 1/N each (`equal`) or the width of their step (`width`): with
+`width` the target is the staircase distribution of the target critic.
+"""
+
+import importlib.util
+
+import pytest
+import torch
+
+from tests.conftest import REPO_ROOT, load_algo
+
+IQN_NAMES = ["td3_iqn", "sac_iqn"]
+FQF_NAMES = ["td3_fqf", "sac_fqf"]
+SCHEMES = ["per-row", "pool", "shared"]
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Small tensors: thread hand-offs on 2 busy cores cost more than the math."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def draws(m, scheme, n_draws, rows, n, pool_size=64):
+    """n_draws draws of each row's fractions: (n_draws, rows, n)."""
+    out = []
+    for _ in range(n_draws):
+        taus, index = m.draw_fractions(scheme, rows, n, pool_size)
+        out.append(m.row_fractions(taus, index).expand(rows, n))
+    return torch.stack(out)
+
+
+def uniform_ks(x: torch.Tensor) -> float:
+    """Kolmogorov-Smirnov distance of the sample x to U(0, 1)."""
+    x = x.flatten().sort().values.double()
+    n = x.numel()
+    i = torch.arange(1, n + 1, dtype=torch.float64)
+    return max((i / n - x).max().item(), (x - (i - 1) / n).max().item())
+
+
+# ---------------------------------------------------------------------------------------------
+# The samplers
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", IQN_NAMES)
+@pytest.mark.parametrize("scheme", SCHEMES)
+def test_each_fraction_is_uniform(name, scheme):
+    m = load_algo(name)
+    torch.manual_seed(0)
+    x = draws(m, scheme, 400, rows=16, n=5)
+    assert bool((x > 0).all()) and bool((x < 1).all()), "fractions must lie strictly inside (0, 1)"
+    # every (row, slot) position is U(0, 1) over the draws; KS 1% critical value at n = 400 is 0.081
+    for row, slot in [(0, 0), (7, 3), (15, 4)]:
+        assert uniform_ks(x[:, row, slot]) < 0.1, (row, slot)
+    # row 0's 5 x 400 fractions together (1% critical value 0.036 for independent ones)
+    assert uniform_ks(x[:, 0]) < 0.045
+
+
+@pytest.mark.parametrize("name", IQN_NAMES)
+@pytest.mark.parametrize("scheme", SCHEMES)
+def test_rows_are_independent_only_unless_shared(name, scheme):
+    """Row 0's and row 1's fractions, over many draws: uncorrelated per row and in a pool, equal when shared."""
+    m = load_algo(name)
+    torch.manual_seed(1)
+    x = draws(m, scheme, 2000, rows=2, n=3)
+    corr = torch.corrcoef(torch.stack([x[:, 0].flatten(), x[:, 1].flatten()]))[0, 1].item()
+    if scheme == "shared":
+        assert torch.equal(x[:, 0], x[:, 1])
+    else:
+        assert abs(corr) < 0.06, corr  # s.e. 1/sqrt(6000) = 0.013
+        assert not torch.equal(x[:, 0], x[:, 1])
+
+
+@pytest.mark.parametrize("name", IQN_NAMES)
+@pytest.mark.parametrize("scheme", SCHEMES)
+def test_target_fractions_independent_of_prediction(name, scheme):
+    """The target's draw and the prediction's are two draws of an update: independent of each other."""
+    m = load_algo(name)
+    torch.manual_seed(2)
+    pairs = [(draws(m, scheme, 1, 8, 4)[0], draws(m, scheme, 1, 8, 4)[0]) for _ in range(3000)]
+    # row 0 of each draw (shared rows are copies of each other): 12,000 pairs, s.e. of corr 0.009
+    first = torch.stack([a[0] for a, _ in pairs]).flatten()
+    second = torch.stack([b[0] for _, b in pairs]).flatten()
+    assert abs(torch.corrcoef(torch.stack([first, second]))[0, 1].item()) < 0.045
+    assert not torch.equal(first, second)
+
+
+@pytest.mark.parametrize("name", IQN_NAMES)
+def test_pool_is_stratified_and_index_in_range(name):
+    m = load_algo(name)
+    torch.manual_seed(3)
+    pool = m.stratified_pool(100)
+    k = torch.arange(100)
+    assert pool.shape == (100,)
+    assert bool((pool > k / 100).all()) and bool((pool < (k + 1) / 100).all()), "p_k must lie in its stratum"
+    taus, index = m.draw_fractions("pool", 32, 7, 100)
+    assert taus.shape == (100,) and index.shape == (32, 7)
+    assert index.dtype == torch.int64 and int(index.min()) >= 0 and int(index.max()) < 100
+    assert torch.equal(m.row_fractions(taus, index), taus[index])
+    # the other schemes' shapes: per row (rows, n), shared (n,), neither with an index
+    taus, index = m.draw_fractions("per-row", 32, 7, 100)
+    assert taus.shape == (32, 7) and index is None
+    taus, index = m.draw_fractions("shared", 32, 7, 100)
+    assert taus.shape == (7,) and index is None
+
+
+def test_samplers_scripts_agree():
+    """Same seed, same draws in td3_iqn and sac_iqn, for every scheme."""
+    for scheme in SCHEMES:
+        out = []
+        for name in IQN_NAMES:
+            torch.manual_seed(9)
+            out.append(draws(load_algo(name), scheme, 3, 4, 5))
+        torch.testing.assert_close(out[0], out[1], atol=0, rtol=0)
+
+
+# ---------------------------------------------------------------------------------------------
+# The critic at each scheme's fractions
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", IQN_NAMES)
+def test_critic_paths_agree(name):
+    """The three ways the critic takes fractions are one function: at a pool with an index, per row,
+    and shared, each row's quantiles (and their gradients) are the same to float tolerance."""
+    m = load_algo(name)
+    torch.manual_seed(4)
+    critic = m.ImplicitQuantileCritics(5, 2, 16, 24, 8, 2).double()
+    obs, action = torch.randn(6, 5, dtype=torch.float64), torch.randn(6, 2, dtype=torch.float64)
+    pool = m.stratified_pool(40).double()
+    index = torch.randint(40, (6, 3))
+    at_pool = critic(obs, action, pool, index)
+    per_row = critic(obs, action, pool[index])
+    assert at_pool.shape == per_row.shape == (2, 6, 3)
+    torch.testing.assert_close(at_pool, per_row, atol=1e-12, rtol=0)
+    # shared taus are per-row taus that happen to be equal in every row
+    shared = pool[:3]
+    torch.testing.assert_close(critic(obs, action, shared), critic(obs, action, shared.expand(6, 3)), atol=1e-12, rtol=0)
+    # the pool path's gradients (through the gather and the one matmul) are the per-row path's
+    grads = []
+    for out in (lambda: critic(obs, action, pool, index), lambda: critic(obs, action, pool[index])):
+        critic.zero_grad()
+        (out() * torch.arange(18, dtype=torch.float64).reshape(1, 6, 3)).sum().backward()
+        grads.append([p.grad.clone() for p in critic.parameters()])
+    for g_pool, g_row in zip(*grads):
+        torch.testing.assert_close(g_pool, g_row, atol=1e-10, rtol=0)
+
+
+def _variance_bench():
+    spec = importlib.util.spec_from_file_location("fraction_variance", REPO_ROOT / "bench" / "fraction_variance.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_gradient_variance_order():
+    """The variance comparison of bench/fraction_variance.py on a small critic: a fixed, roughly
+    calibrated critic and a fixed batch, many draws of the fractions; the variance of the critic
+    gradient is about that of exact per-row IQN with the pool, and many times larger when shared."""
+    bench = _variance_bench()
+    m = load_algo("sac_iqn")
+    critic = bench.fitted_critic(m, hidden=32, embedding=32, fit_steps=150, batch=128, n=8)
+    var = {s: bench.gradient_variance(m, critic, s, n=8, draws=80, batch=128, pool_size=256) for s in SCHEMES}
+    ratio_pool, ratio_shared = var["pool"] / var["per-row"], var["shared"] / var["per-row"]
+    assert 0.6 < ratio_pool < 1.6, var
+    assert ratio_shared > 10, var
+
+
+# ---------------------------------------------------------------------------------------------
+# FQF: target atom weights
+# ---------------------------------------------------------------------------------------------
+
+
+def _fitted_quantiles(m, target, target_weights, taus, kappa=1e-4, grid=None):
+    """argmin over theta of each fraction's quantile Huber loss against the fixed target atoms, on a
+    fine grid: where the loss's gradient (from quantile_huber_terms) turns non-negative.
+    target (M,), target_weights (M,) or None, taus (N,) -> (N,)."""
+    grid = torch.linspace(-3, 3, 60001, dtype=torch.float64) if grid is None else grid
+    n = taus.shape[0]
+    quantiles = grid.unsqueeze(-1).expand(-1, n)  # every row of the grid: theta_i = g for all i
+    weights = None if target_weights is None else target_weights.expand(grid.shape[0], -1)
+    _, grad = m.quantile_huber_terms(quantiles, target.expand(grid.shape[0], -1), taus.expand_as(quantiles),
+                                     kappa, weights)
+    first_nonneg = (grad >= 0).double().argmax(0)  # the loss is convex in theta: its gradient rises
+    return grid[first_nonneg]
+
+
+@pytest.mark.parametrize("name", FQF_NAMES)
+def test_width_weights_recover_the_staircase(name):
+    """A staircase target at unequal fractions: width weights make quantile regression at the
+    staircase's own midpoints recover its levels exactly, and so its mean; equal weights do not."""
+    m = load_algo(name)
+    taus = torch.tensor([0.0, 0.05, 0.15, 0.4, 0.8, 1.0], dtype=torch.float64)  # unequal steps
+    levels = torch.tensor([-2.0, -1.0, 0.0, 0.5, 2.0], dtype=torch.float64)
+    widths = m.fraction_widths(taus)
+    torch.testing.assert_close(widths, torch.tensor([0.05, 0.1, 0.25, 0.4, 0.2], dtype=torch.float64))
+    tau_hats = m.midpoint_fractions(taus)
+    step = 6 / 60000
+    fit_width = _fitted_quantiles(m, levels, widths, tau_hats)
+    torch.testing.assert_close(fit_width, levels, atol=2 * step + 1e-4, rtol=0)
+    true_mean = (widths * levels).sum()
+    assert abs(m.fqf_q_value(taus, fit_width) - true_mean) < 1e-3
+    # equal weights: the target is 1/5 on each level, whose tau_hat-quantiles are other levels
+    fit_equal = _fitted_quantiles(m, levels, None, tau_hats)
+    # F_equal^-1 at 0.025, 0.1, 0.275, 0.6, 0.9 = levels 0, 0, 1, 3, 4 (quantile of 5 equal atoms)
+    torch.testing.assert_close(fit_equal, levels[[0, 0, 1, 3, 4]], atol=2 * step + 1e-4, rtol=0)
+    assert abs(m.fqf_q_value(taus, fit_equal) - true_mean) > 0.3
+
+
+@pytest.mark.parametrize("name", FQF_NAMES)
+def test_equal_weights_are_the_default_loss(name):
+    """Explicit weights 1/M give the default loss (value and gradient); weights enter as w_j."""
+    m = load_algo(name)
+    torch.manual_seed(5)
+    quantiles = torch.randn(2, 4, 3, dtype=torch.float64, requires_grad=True)
+    target, taus = torch.randn(4, 6, dtype=torch.float64), torch.rand(2, 4, 3, dtype=torch.float64)
+    default = m.quantile_huber_loss(quantiles, target, taus)
+    (g_default,) = torch.autograd.grad(default, quantiles)
+    equal = m.quantile_huber_loss(quantiles, target, taus, target_weights=torch.full((4, 6), 1 / 6, dtype=torch.float64))
+    (g_equal,) = torch.autograd.grad(equal, quantiles)
+    torch.testing.assert_close(equal, default, atol=1e-12, rtol=0)
+    torch.testing.assert_close(g_equal, g_default, atol=1e-12, rtol=0)
+    # a weight on one atom alone is the loss against that atom alone
+    one_hot = torch.zeros(4, 6, dtype=torch.float64)
+    one_hot[:, 2] = 1
+    torch.testing.assert_close(m.quantile_huber_loss(quantiles, target, taus, target_weights=one_hot),
+                               m.quantile_huber_loss(quantiles, target[:, 2:3], taus), atol=1e-12, rtol=0)
+    # and the custom gradient is autograd's through the formula, with weights
+    w = torch.rand(4, 6, dtype=torch.float64)
+    w = w / w.sum(-1, keepdim=True)
+    torch.autograd.gradcheck(lambda q: m.quantile_huber_loss(q, target, taus, target_weights=w), (quantiles,))
+
+
+# ---------------------------------------------------------------------------------------------
+# The flags, end to end
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name,flags", [
+    ("td3_iqn", dict(fraction_sampling="per-row")), ("sac_iqn", dict(fraction_sampling="shared")),
+    ("sac_iqn", dict(fraction_sampling="pool", fraction_pool=16)),
+    ("td3_fqf", dict(target_atom_weights="width")), ("sac_fqf", dict(target_atom_weights="width")),
+])
+def test_flags_run_and_are_recorded(name, flags, run_script, tmp_path):
+    import json
+
+    from tests.conftest import tiny_for
+
+    args = dict(tiny_for(name), env="Pendulum-v1", total_timesteps=150, eval_freq=150,
+                output_dir=tmp_path, run_name="run", **flags)
+    proc = run_script(name, **args)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    for key, value in flags.items():
+        assert config[key] == value
+    assert (tmp_path / "run" / "summary.json").exists()
+
+
+@pytest.mark.parametrize("name,flag,value", [("sac_iqn", "--fraction-sampling", "rows"),
+                                             ("td3_iqn", "--fraction-pool", "0"),
+                                             ("sac_fqf", "--target-atom-weights", "widths")])
+def test_bad_values_are_one_error(name, flag, value, tmp_path):
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, str(REPO_ROOT / "algos" / f"{name}.py"), "--env", "Pendulum-v1",
+                           "--output-dir", str(tmp_path), flag, value], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    assert flag in proc.stderr or value in proc.stderr
