@@ -18,6 +18,19 @@ finished run; only finished runs are used) and writes into FIGDIR (default DIR/p
 - compute_time.csv / compute_time.md: seconds per 1000 environment steps (a run's wall time, which
   includes its evaluations, / steps * 1000) by algorithm and N, and the ratio to the QR variant of
   the same base algorithm (the paper's section 5.1: IQN and FQF took up to 5 times as long as QR);
+- rliable/ (Agarwal et al. 2021, computed by the rliable library; --bootstrap-reps resamples, seeded):
+  the score of a run is the mean of its last --last-evals (5) evaluation returns (fewer if it has
+  fewer); per environment and, when there are two or more, across environments on normalised scores:
+  - iqm.csv / iqm.md: the interquartile mean over seeds per algorithm and N with its stratified
+    bootstrap 95% confidence interval; <env>__iqm.png;
+  - <env>__N<n>__performance_profile.png: the fraction of runs scoring above tau, per algorithm,
+    with bootstrap 95% bands;
+  - probability_of_improvement.csv / .md and <env>__<td3|sac>__N<n>__probability_of_improvement.png:
+    P(X > Y) (a random run of X scores above one of Y) for the three fraction strategies pairwise,
+    per base algorithm and N, with its 95% interval;
+  - across environments (files named all_envs__*): each score min-max normalised per environment,
+    0 the mean first evaluation of all the environment's runs (the untrained actor), 1 the best
+    evaluation of any run in it; an algorithm and N enter with the seeds it has in every environment;
 - missing.txt, when the sweep is incomplete: the runs asked for (DIR/sweep.json, else every
   combination of the environments, algorithms, N and seeds found) that have not finished.
 Figures and tables cover what exists, and say what is missing.
@@ -26,8 +39,10 @@ Figures and tables cover what exists, and say what is missing.
 import argparse
 import csv
 import json
+import os
 import re
 import sys
+import warnings
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -306,6 +321,222 @@ def make_figures(groups: dict, out: Path) -> list:
 
 
 # ---------------------------------------------------------------------------------------------
+# rliable aggregates (Agarwal et al. 2021, "Deep RL at the edge of the statistical precipice")
+# ---------------------------------------------------------------------------------------------
+
+ALL_ENVS = "all_envs"  # the file prefix and table label of the aggregate across environments
+# rliable hands arch a RandomState, which arch 7 accepts with a FutureWarning per interval
+warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
+
+
+def final_score(run: RunResult, last_evals: int) -> float:
+    """A run's score: the mean of its last `last_evals` evaluations (the last one alone is noisier)."""
+    return float(np.mean(run.returns[-last_evals:]))
+
+
+def score_matrices(groups: dict, last_evals: int) -> dict:
+    """{env: {(algo, N): scores (seeds, 1)}} per environment, and under ALL_ENVS {(algo, N): normalised
+    scores (seeds, envs)} when two or more environments are there, with the normaliser per env."""
+    per_env = defaultdict(dict)
+    for (env, algo, n), runs in groups.items():
+        per_env[env][algo, n] = np.array([[final_score(run, last_evals)] for run in runs])
+    per_env = dict(per_env)
+    envs = sorted(per_env)
+    normalisers = {}
+    for env in envs:
+        runs = [run for (e, _, _), rs in groups.items() if e == env for run in rs]
+        low = float(np.mean([run.returns[0] for run in runs]))
+        high = float(max(run.returns.max() for run in runs))
+        normalisers[env] = (low, high if high > low else low + 1.0)
+    result = {env: per_env[env] for env in envs}
+    if len(envs) >= 2:
+        across = {}
+        for key in sorted({k for env in envs for k in per_env[env]}, key=lambda k: (algo_order(k[0]), k[1])):
+            if not all(key in per_env[env] for env in envs):
+                continue
+            seeds = set.intersection(*({r.seed for r in groups[env, key[0], key[1]]} for env in envs))
+            if not seeds:
+                continue
+            columns = []
+            for env in envs:
+                low, high = normalisers[env]
+                runs = [r for r in groups[env, key[0], key[1]] if r.seed in seeds]
+                columns.append([(final_score(r, last_evals) - low) / (high - low) for r in runs])
+            across[key] = np.array(columns).T
+        if across:
+            result[ALL_ENVS] = across
+    return result, normalisers
+
+
+def label(key) -> str:
+    algo, n = key
+    return f"{algo} N={n}"
+
+
+def iqm_estimates(scores: dict, reps: int, seed: int = 0):
+    """rliable's IQM and its stratified bootstrap 95% CI per entry of {key: (runs, tasks)}:
+    {key: (iqm, low, high)}."""
+    from rliable import library as rly, metrics
+
+    point, interval = rly.get_interval_estimates(
+        scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps,
+        random_state=np.random.RandomState(seed))
+    return {k: (float(point[k][0]), float(interval[k][0, 0]), float(interval[k][1, 0])) for k in scores}
+
+
+def improvement_estimates(pairs: dict, reps: int, seed: int = 0):
+    """rliable's probability of improvement P(X > Y) with its 95% CI per {name: (scores_x, scores_y)}."""
+    from rliable import library as rly, metrics
+
+    point, interval = rly.get_interval_estimates(pairs, metrics.probability_of_improvement, reps=reps,
+                                                 random_state=np.random.RandomState(seed))
+    return {k: (float(point[k]), *map(float, np.ravel(interval[k]))) for k in pairs}
+
+
+def profile_estimates(scores: dict, taus: np.ndarray, reps: int, seed: int = 0):
+    """rliable's performance profile (fraction of runs above each tau) with bootstrap 95% bands."""
+    from rliable import library as rly
+
+    return rly.get_interval_estimates(scores, lambda x: score_distribution(x, taus), reps=reps,
+                                      random_state=np.random.RandomState(seed))
+
+
+def score_distribution(scores: np.ndarray, taus: np.ndarray) -> np.ndarray:
+    """rliable's score_distributions (fraction of all runs' scores above each tau) without its
+    np.vectorize over taus, which took most of --plot's time; tests check the two agree."""
+    return (scores.reshape(-1, 1) > taus.reshape(1, -1)).mean(axis=0)
+
+
+def strategy_pairs(scores: dict):
+    """(base, N, 'x,y', (scores_x, scores_y)) for the fraction strategies pairwise where both exist."""
+    order = list(STRATEGIES)
+    for base in BASES:
+        for n in sorted({n for _, n in scores}):
+            for i, x in enumerate(order):
+                for y in order[i + 1:]:
+                    kx, ky = (f"{base}_{x}", n), (f"{base}_{y}", n)
+                    if kx in scores and ky in scores:
+                        yield base, n, f"{base}_{x},{base}_{y}", (scores[kx], scores[ky])
+
+
+def rliable_outputs(groups: dict, out: Path, reps: int, last_evals: int) -> list:
+    """The rliable tables and figures in out; returns the files written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from rliable import plot_utils
+
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    matrices, normalisers = score_matrices(groups, last_evals)
+    iqm_rows, poi_rows = [], []
+    for env, scores in matrices.items():
+        normalised = env == ALL_ENVS
+        unit = "normalised score" if normalised else "score (return)"
+        iqm = iqm_estimates(scores, reps)
+        for key, (point, low, high) in iqm.items():
+            iqm_rows.append({"env": env, "algo": key[0], "n_quantiles": key[1], "seeds": scores[key].shape[0],
+                             "tasks": scores[key].shape[1], "iqm": point, "ci_low": low, "ci_high": high})
+        keys = list(scores)
+        fig, ax = plt.subplots(figsize=(6, 0.45 * len(keys) + 1.4))
+        for i, key in enumerate(keys):
+            point, low, high = iqm[key]
+            base, strategy = split_algo(key[0])
+            ax.plot([low, high], [i, i], color=STRATEGY_COLORS.get(strategy, "gray"), linewidth=6, alpha=0.6)
+            ax.plot([point], [i], "k|", markersize=14)
+        ax.set_yticks(range(len(keys)), [f"{label(k)} ({scores[k].shape[0]} seeds)" for k in keys], fontsize=8)
+        ax.invert_yaxis()
+        ax.set_xlabel(f"IQM of the {unit}")
+        ax.grid(alpha=0.3, axis="x")
+        ax.set_title(f"{env}: interquartile mean, stratified bootstrap 95% CI\n"
+                     f"(score: mean of the last {last_evals} evaluations)", fontsize=9)
+        save(fig, out / f"{env}__iqm.png", written)
+        plt.close(fig)
+
+        # performance profiles, one figure per N (the algorithms at one resolution)
+        everything = np.concatenate([v.ravel() for v in scores.values()])
+        taus = np.linspace(everything.min() - 1e-9, everything.max(), 81)
+        for n in sorted({n for _, n in keys}):
+            at_n = {label(k): scores[k] for k in keys if k[1] == n}
+            profiles, bands = profile_estimates(at_n, taus, reps)
+            fig, ax = plt.subplots(figsize=(6, 4))
+            plot_utils.plot_performance_profiles(profiles, taus, performance_profile_cis=bands, ax=ax,
+                                                 xlabel=f"{unit} $\\tau$",
+                                                 ylabel="fraction of runs with score > $\\tau$")
+            # rliable draws no legend; its lines come in the order of at_n (the bands are not lines)
+            ax.legend(ax.get_lines()[:len(at_n)], [f"{k} ({at_n[k].shape[0]} seeds)" for k in at_n], fontsize=8)
+            ax.set_title(f"{env}, N = {n}: performance profile (bootstrap 95% band)", fontsize=9)
+            save(fig, out / f"{env}__N{n}__performance_profile.png", written)
+            plt.close(fig)
+
+        # probability of improvement between the fraction strategies
+        pairs = list(strategy_pairs(scores))
+        estimates = improvement_estimates({name: xy for _, _, name, xy in pairs}, reps) if pairs else {}
+        for base, n, name, (x, y) in pairs:
+            point, low, high = estimates[name]
+            poi_rows.append({"env": env, "base": base, "n_quantiles": n, "x": name.split(",")[0],
+                             "y": name.split(",")[1], "seeds_x": x.shape[0], "seeds_y": y.shape[0],
+                             "p_x_better": point, "ci_low": low, "ci_high": high})
+        for base in BASES:
+            for n in sorted({n for b, n, _, _ in pairs if b == base}):
+                names = [name for b, m, name, _ in pairs if b == base and m == n]
+                fig, ax = plt.subplots(figsize=(6, 0.6 * len(names) + 2.0))
+                plot_utils.plot_probability_of_improvement(
+                    {k: estimates[k][0] for k in names}, {k: np.array(estimates[k][1:]) for k in names}, ax=ax)
+                ax.set_xlim(-0.02, 1.02)  # an interval [1, 1] would sit on the frame
+                fig.suptitle(f"{env}, {BASES[base]}, N = {n}: P(X > Y), bootstrap 95% CI", fontsize=10)
+                save(fig, out / f"{env}__{base}__N{n}__probability_of_improvement.png", written)
+                plt.close(fig)
+
+    write_csv(out / "iqm.csv", iqm_rows)
+    (out / "iqm.md").write_text(iqm_markdown(iqm_rows, last_evals, reps, normalisers))
+    written += [out / "iqm.csv", out / "iqm.md"]
+    if poi_rows:
+        write_csv(out / "probability_of_improvement.csv", poi_rows)
+        (out / "probability_of_improvement.md").write_text(poi_markdown(poi_rows, last_evals, reps))
+        written += [out / "probability_of_improvement.csv", out / "probability_of_improvement.md"]
+    return written
+
+
+def iqm_markdown(rows: list, last_evals: int, reps: int, normalisers: dict) -> str:
+    lines = ["# Interquartile mean (rliable) per environment, algorithm and N", "",
+             f"Score of a run: the mean of its last {last_evals} evaluation returns. IQM over seeds (the mean "
+             f"of the middle 50 % of the scores), in brackets its stratified bootstrap 95% confidence "
+             f"interval ({reps} resamples). With few seeds the interval is wide and the IQM close to the "
+             f"median.", ""]
+    for env in sorted({r["env"] for r in rows}, key=lambda e: (e == ALL_ENVS, e)):
+        if env == ALL_ENVS:
+            lines += [f"## All environments, normalised", "",
+                      "Per environment (score - low) / (high - low); low: the mean first evaluation of all its "
+                      "runs (the untrained actor), high: the best evaluation of any of its runs: " +
+                      "; ".join(f"{e} {lo:.1f} to {hi:.1f}" for e, (lo, hi) in normalisers.items()) + ".", ""]
+        else:
+            lines += [f"## {env}", ""]
+        lines += ["| algorithm | N | seeds | IQM [95% CI] |", "|---|---:|---:|---:|"]
+        digits = 3 if env == ALL_ENVS else 1
+        for r in [r for r in rows if r["env"] == env]:
+            lines.append(f"| {r['algo']} | {r['n_quantiles']} | {r['seeds']} | {r['iqm']:.{digits}f} "
+                         f"[{r['ci_low']:.{digits}f}, {r['ci_high']:.{digits}f}] |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def poi_markdown(rows: list, last_evals: int, reps: int) -> str:
+    lines = ["# Probability of improvement (rliable) between the fraction strategies", "",
+             f"P(X > Y): the probability that a run of X scores above a run of Y (Mann-Whitney U / "
+             f"(m n); ties count half), score the mean of the last {last_evals} evaluations; across "
+             f"environments the mean of the per-environment probabilities. In brackets the stratified "
+             f"bootstrap 95% interval ({reps} resamples). 0.5: no evidence either way.", ""]
+    lines += ["| environment | base | N | X | Y | seeds X / Y | P(X > Y) [95% CI] |",
+              "|---|---|---:|---|---|---:|---:|"]
+    for r in rows:
+        lines.append(f"| {r['env']} | {BASES[r['base']]} | {r['n_quantiles']} | {r['x']} | {r['y']} "
+                     f"| {r['seeds_x']} / {r['seeds_y']} | {r['p_x_better']:.2f} [{r['ci_low']:.2f}, {r['ci_high']:.2f}] |")
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------------------------
 # What is missing
 # ---------------------------------------------------------------------------------------------
 
@@ -344,7 +575,14 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="benchmark.sh --plot", description=__doc__.split("\n")[0])
     p.add_argument("sweep_dir", metavar="DIR", help="the sweep's --output-dir")
     p.add_argument("--out", help="folder for the figures and tables (default: DIR/plots)")
+    p.add_argument("--bootstrap-reps", type=int, default=int(os.environ.get("RLIABLE_REPS", 2000)),
+                   help="bootstrap resamples of rliable's confidence intervals (default: $RLIABLE_REPS or 2000; "
+                        "rliable's own default, 50000, takes minutes per sweep)")
+    p.add_argument("--last-evals", type=int, default=5,
+                   help="a run's score for rliable: the mean of its last this many evaluations (default: 5)")
     args = p.parse_args(argv)
+    if args.bootstrap_reps < 1 or args.last_evals < 1:
+        raise UserError("--bootstrap-reps and --last-evals must be at least 1")
     sweep_dir = Path(args.sweep_dir)
     if not sweep_dir.is_dir():
         raise UserError(f"{sweep_dir} is not a folder")
@@ -366,11 +604,14 @@ def main(argv=None) -> int:
     write_csv(out / "compute_time.csv", compute)
     (out / "summary.md").write_text(summary_markdown(summary))
     (out / "compute_time.md").write_text(compute_time_markdown(compute))
+    aggregates = rliable_outputs(groups, out / "rliable", args.bootstrap_reps, args.last_evals)
 
     missing = missing_report(sweep_dir, runs)
     (out / "missing.txt").unlink(missing_ok=True)
     print(f"{len(finished)} finished runs in {len(groups)} groups (env, algorithm, N): "
-          f"{len(figures)} figures, summary.md/.csv, compute_time.md/.csv in {out}")
+          f"{len(figures)} figures, summary.md/.csv, compute_time.md/.csv in {out}; rliable's IQM, "
+          f"performance profiles and probability of improvement ({len(aggregates)} files, scores: mean of "
+          f"the last {args.last_evals} evaluations; across environments min-max normalised) in {out / 'rliable'}")
     if missing:
         (out / "missing.txt").write_text("\n".join(missing) + "\n")
         print(f"incomplete sweep: {len(missing)} run(s) asked for have not finished (all in {out / 'missing.txt'}):")

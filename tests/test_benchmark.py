@@ -36,7 +36,8 @@ TIMEOUT_S = 300
 
 def benchmark(*args, timeout=TIMEOUT_S, **kwargs) -> subprocess.CompletedProcess:
     """./benchmark.sh ARGS with this interpreter; the CompletedProcess, text output."""
-    env = {**os.environ, "PYTHON": sys.executable, **kwargs.pop("env", {})}
+    # few bootstrap resamples: --plot's rliable intervals are checked for what they are, not how tight
+    env = {**os.environ, "PYTHON": sys.executable, "RLIABLE_REPS": "200", **kwargs.pop("env", {})}
     return subprocess.run(["bash", str(BENCHMARK), *map(str, args)], capture_output=True, text=True,
                           env=env, timeout=timeout, **kwargs)
 
@@ -282,6 +283,20 @@ def test_plot_writes_figures_and_tables_that_match_the_runs(tiny_sweep, tmp_path
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000, name
     assert not (out / "missing.txt").exists() and "incomplete" not in proc.stdout
 
+    # rliable: with 2 seeds the IQM trims nothing, so it is the mean of the runs' scores (the mean
+    # of their last 5 evaluations, here all 3), and the bootstrap interval lies within the scores
+    rliable = out / "rliable"
+    assert {p.name for p in rliable.glob("*.png")} == {
+        f"{ENV}__iqm.png", *(f"{ENV}__N{n}__performance_profile.png" for n in SWEEP_NS)}
+    iqm_rows = read_csv_rows(rliable / "iqm.csv")
+    assert len(iqm_rows) == len(SWEEP_ALGOS) * len(SWEEP_NS)
+    for row in iqm_rows:
+        scores = [np.mean(read_eval(tiny_sweep["dir"] / run_name(ENV, row["algo"], row["n_quantiles"], s) / "eval.csv")[1][-5:])
+                  for s in SWEEP_SEEDS]
+        assert float(row["iqm"]) == pytest.approx(np.mean(scores), rel=1e-4, abs=1e-4)
+        assert min(scores) - 1e-3 <= float(row["ci_low"]) <= float(row["iqm"]) <= float(row["ci_high"]) <= max(scores) + 1e-3
+    assert not (rliable / "probability_of_improvement.csv").exists()  # only QR ran: no strategies to compare
+
     # the summary table, from the runs' own files: final and best return, wall time, over seeds
     rows = read_csv_rows(out / "summary.csv")
     assert len(rows) == len(SWEEP_ALGOS) * len(SWEEP_NS)
@@ -409,3 +424,82 @@ def test_slurm_array_runs_the_sweep_and_requeued_tasks_resume(slurm, tmp_path):
     # submitting again: everything has finished, nothing is submitted
     again = benchmark(*sweep, env=slurm)
     assert again.returncode == 0 and "2 finished already, 0 to submit" in again.stdout, again.stdout + again.stderr
+
+
+# ---------------------------------------------------------------------------------------------
+# --plot's rliable aggregates on made-up scores with known answers
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def plot_module():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_plot", REPO_ROOT / "bench" / "plot.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def fake_group(plot_module, env, algo, n, finals, first=0.0, best=None):
+    """RunResult per seed: evaluations first, best (seed 1) or final, then five that average to final."""
+    runs = []
+    for seed, final in enumerate(finals, start=1):
+        peak = best if best is not None and seed == 1 else final
+        returns = np.array([first, peak, final - 1.0, final + 1.0, final, final - 2.0, final + 2.0])
+        runs.append(plot_module.RunResult(env, algo, n, seed, Path("."), steps=np.arange(1, 8) * 1000,
+                                          returns=returns, summary={}))
+    return runs
+
+
+def test_iqm_of_known_scores(plot_module):
+    scores = {("sac_qr", 7): np.array([[1.0], [2.0], [3.0], [4.0], [5.0], [6.0], [7.0], [100.0]])}
+    point, low, high = plot_module.iqm_estimates(scores, reps=200)[("sac_qr", 7)]
+    assert point == pytest.approx(4.5)  # the middle half, 3 4 5 6: the outlier 100 is trimmed away
+    assert low <= point <= high < 100
+
+
+def test_iqm_interval_shrinks_with_more_seeds(plot_module):
+    # the same five scores, seen once, 4 and 20 times: the same IQM, known better each time
+    scores, key, widths = np.array([80.0, 90.0, 100.0, 110.0, 120.0]), ("td3_qr", 7), []
+    for copies in [1, 4, 20]:
+        point, low, high = plot_module.iqm_estimates({key: np.tile(scores, copies).reshape(-1, 1)}, reps=500)[key]
+        assert point == pytest.approx(100.0) and low < 100.0 < high
+        widths.append(high - low)
+    assert widths[0] > widths[1] > widths[2]
+    assert widths[2] < widths[0] / 3  # about 1/sqrt(20) of it
+
+
+def test_a_dominating_strategy_has_probability_of_improvement_near_1(plot_module):
+    rng = np.random.default_rng(1)
+    scores = {("td3_qr", 7): rng.normal(0.0, 1.0, (10, 1)), ("td3_iqn", 7): rng.normal(0.0, 1.0, (10, 1)),
+              ("td3_fqf", 7): rng.normal(10.0, 1.0, (10, 1))}
+    pairs = {name: xy for _, _, name, xy in plot_module.strategy_pairs(scores)}
+    assert set(pairs) == {"td3_qr,td3_iqn", "td3_qr,td3_fqf", "td3_iqn,td3_fqf"}
+    estimates = plot_module.improvement_estimates(pairs, reps=300)
+    for name in ["td3_qr,td3_fqf", "td3_iqn,td3_fqf"]:  # X never beats the dominating fqf
+        point, low, high = estimates[name]
+        assert point == pytest.approx(0.0) and high < 0.05
+    point, low, high = estimates["td3_qr,td3_iqn"]  # the same distribution: no evidence either way
+    assert low < 0.5 < high
+
+
+def test_profile_function_is_rliables(plot_module):
+    from rliable import library as rly
+
+    scores, taus = np.random.default_rng(2).normal(0.0, 1.0, (7, 3)), np.linspace(-3, 3, 25)
+    np.testing.assert_allclose(plot_module.score_distribution(scores, taus), rly.score_distributions(scores, taus))
+
+
+def test_scores_across_environments_are_min_max_normalised(plot_module):
+    groups = {}
+    for env, scale in [("A-v0", 1.0), ("B-v0", 100.0)]:
+        for algo, finals in [("td3_qr", [2.0, 4.0]), ("td3_fqf", [6.0, 8.0])]:
+            groups[env, algo, 7] = fake_group(plot_module, env, algo, 7, [scale * f for f in finals],
+                                              first=scale * 0.0, best=scale * 10.0)
+    matrices, normalisers = plot_module.score_matrices(groups, last_evals=5)
+    assert normalisers == {"A-v0": (0.0, 10.0), "B-v0": (0.0, 1000.0)}
+    # scores: the mean of the last 5 evaluations, final - 1, + 1, 0, - 2, + 2, i.e. the final one
+    np.testing.assert_allclose(matrices["A-v0"]["td3_fqf", 7], [[6.0], [8.0]])
+    # B is A times 100: normalised, the two environments' columns agree
+    np.testing.assert_allclose(matrices["all_envs"]["td3_qr", 7], [[0.2, 0.2], [0.4, 0.4]])
