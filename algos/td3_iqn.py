@@ -17,13 +17,15 @@ Choices the paper leaves open, and ours (one line of why each):
 - Actor's Q: the mean over K fresh fractions, K = N by default (--n-policy-quantiles; IQN used 32):
   one flag sets the resolution of the whole method.
 - Fractions per row, as IQN (--fraction-sampling pool, the default): every pass draws a fresh
-  stratified pool of P = 1024 fractions (k + U_k) / P, embeds it once, and each row keeps its own N
+  stratified pool of P = 128 fractions (k + U_k) / P, embeds it once, and each row keeps its own N
   of them, drawn uniformly with replacement: each fraction is U(0, 1), and what the rows share (the
-  pool) is nearly uniform, so the batch average reduces the fractions' noise as per-row IQN does
-  (README, "Sampled fractions per row": gradient variance 1.0-1.1x exact per-row, against 40-200x
-  for one set shared by the batch). The quantiles at all P pool fractions are one (C, B, E) x (C, E, P)
-  matmul per critic pass, independent of N. `per-row` (IQN exactly: B x N embeddings) and
-  `shared` (one set for the whole batch, this project's first version) stay for comparison.
+  pool) is nearly uniform, so the batch average reduces the fractions' noise almost as per-row IQN
+  does. Measured (README, "Sampled fractions per row"): critic-gradient variance 1.4-1.6x exact
+  per-row IQN's at N = 51 and 100, against 56-77x with one set shared by the batch; the quantiles at
+  all P pool fractions are one (C, B, E) x (C, E, P) matmul per pass, whatever N: at N = 51, 1.46x
+  (td3) and 1.23x (sac) QR's time per step, where P = 256 (variance 1.1x) costs td3 1.58x.
+  `per-row` (IQN exactly: B x N embeddings, 5.8x sac_qr's time at N = 51) and `shared` (one set
+  for the whole batch, this project's first version) stay for comparison.
 - Both critics see the same fractions in each row: their atoms are compared like for like.
 - Sampled fractions are clamped into [eps, 1 - eps] (eps = 2^-23): torch.rand can return exactly 0.
 - Merge: the features psi(s, a) (the second hidden layer's output, width E) times the fraction
@@ -82,7 +84,7 @@ class Args:
     fraction_sampling: Literal["pool", "per-row", "shared"] = "pool"
     """how rows get their fractions: pool (each row its own N of a fresh stratified pool), per-row
     (each row N of its own, IQN exactly, costly), shared (one set for the whole batch)"""
-    fraction_pool: int = 1024
+    fraction_pool: int = 128
     """size P of the stratified pool of --fraction-sampling pool"""
     seed: int = 1
     """seed of the run (python, numpy, torch, environment)"""

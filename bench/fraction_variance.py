@@ -56,14 +56,15 @@ def fitted_critic(m, obs_dim=8, act_dim=2, hidden=256, embedding=256, fit_steps=
     return critic
 
 
-def gradient_variance(m, critic, scheme, n, draws=200, batch=256, pool_size=1024, obs_dim=8, act_dim=2, seed=1):
+def gradient_variance(m, critic, scheme, n, draws=200, batch=256, pool_size=128, obs_dim=8, act_dim=2, seed=1):
     """Trace of the covariance, over `draws` draws of the fractions, of the critic loss's gradient."""
     torch.manual_seed(seed)
     obs, actions = torch.randn(batch, obs_dim), torch.rand(batch, act_dim) * 2 - 1
     grads = []
     for _ in range(draws):
         with torch.no_grad():  # the critic is its own target: atoms at the target's fresh fractions
-            target = critic(obs, actions, *m.draw_fractions(scheme, batch, n, pool_size)).min(0).values  # (B, N')
+            next_quantiles = critic(obs, actions, *m.draw_fractions(scheme, batch, n, pool_size))  # (C, B, N')
+            target = m.lower_critic_atoms(next_quantiles, next_quantiles.mean(-1))  # (B, N')
         taus, index = m.draw_fractions(scheme, batch, n, pool_size)
         loss = m.quantile_huber_loss(critic(obs, actions, taus, index), target, m.row_fractions(taus, index)) * 2
         critic.zero_grad()
@@ -79,7 +80,7 @@ def main():
     p.add_argument("--n-quantiles", default="7 51 100")
     p.add_argument("--draws", type=int, default=200)
     p.add_argument("--fit-steps", type=int, default=300)
-    p.add_argument("--pool", type=int, default=1024)
+    p.add_argument("--pool", type=int, default=128)
     args = p.parse_args()
     m = load_script(args.script)
     critic = fitted_critic(m, fit_steps=args.fit_steps)
