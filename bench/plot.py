@@ -82,6 +82,11 @@ class RunResult:
         return f"{self.env}__{self.algo}__N{self.n_quantiles}__s{self.seed}"
 
 
+def seeds_label(n: int) -> str:
+    """'1 seed', '3 seeds': the count of seeds a curve or an interval stands on."""
+    return f"{n} seed" if n == 1 else f"{n} seeds"
+
+
 def read_eval_csv(path: Path):
     """eval.csv -> (steps, mean returns), in step order."""
     with open(path, newline="") as f:
@@ -244,7 +249,7 @@ def compute_time_markdown(rows: list) -> str:
 
 def draw(ax, runs: list, label: str, color=None, linestyle="-"):
     steps, mean, std = curve_over_seeds(runs)
-    line, = ax.plot(steps, mean, label=f"{label} ({len(runs)} seeds)", color=color, linestyle=linestyle)
+    line, = ax.plot(steps, mean, label=f"{label} ({seeds_label(len(runs))})", color=color, linestyle=linestyle)
     ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2, linewidth=0)
 
 
@@ -445,7 +450,7 @@ def rliable_outputs(groups: dict, out: Path, reps: int, last_evals: int) -> list
             base, strategy = split_algo(key[0])
             ax.plot([low, high], [i, i], color=STRATEGY_COLORS.get(strategy, "gray"), linewidth=6, alpha=0.6)
             ax.plot([point], [i], "k|", markersize=14)
-        ax.set_yticks(range(len(keys)), [f"{label(k)} ({scores[k].shape[0]} seeds)" for k in keys], fontsize=8)
+        ax.set_yticks(range(len(keys)), [f"{label(k)} ({seeds_label(scores[k].shape[0])})" for k in keys], fontsize=8)
         ax.invert_yaxis()
         ax.set_xlabel(f"IQM of the {unit}")
         ax.grid(alpha=0.3, axis="x")
@@ -465,7 +470,7 @@ def rliable_outputs(groups: dict, out: Path, reps: int, last_evals: int) -> list
                                                  xlabel=f"{unit} $\\tau$",
                                                  ylabel="fraction of runs with score > $\\tau$")
             # rliable draws no legend; its lines come in the order of at_n (the bands are not lines)
-            ax.legend(ax.get_lines()[:len(at_n)], [f"{k} ({at_n[k].shape[0]} seeds)" for k in at_n], fontsize=8)
+            ax.legend(ax.get_lines()[:len(at_n)], [f"{k} ({seeds_label(at_n[k].shape[0])})" for k in at_n], fontsize=8)
             ax.set_title(f"{env}, N = {n}: performance profile (bootstrap 95% band)", fontsize=9)
             save(fig, out / f"{env}__N{n}__performance_profile.png", written)
             plt.close(fig)

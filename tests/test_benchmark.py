@@ -503,3 +503,9 @@ def test_scores_across_environments_are_min_max_normalised(plot_module):
     np.testing.assert_allclose(matrices["A-v0"]["td3_fqf", 7], [[6.0], [8.0]])
     # B is A times 100: normalised, the two environments' columns agree
     np.testing.assert_allclose(matrices["all_envs"]["td3_qr", 7], [[0.2, 0.2], [0.4, 0.4]])
+
+
+def test_seed_counts_read_as_english(plot_module):
+    """Figures say '1 seed', not '1 seeds'."""
+    assert plot_module.seeds_label(1) == "1 seed"
+    assert plot_module.seeds_label(3) == "3 seeds"
