@@ -20,8 +20,8 @@ Choices the paper leaves open, and ours (one line of why each):
   stratified pool of P = 128 fractions (k + U_k) / P, embeds it once, and each row keeps its own N
   of them, drawn uniformly with replacement: each fraction is U(0, 1), and what the rows share (the
   pool) is nearly uniform, so the batch average reduces the fractions' noise almost as per-row IQN
-  does. Measured (README, "Sampled fractions per row"): critic-gradient variance 1.4-1.6x exact
-  per-row IQN's at N = 51 and 100, against 56-77x with one set shared by the batch; the quantiles at
+  does. Measured (README, "Sampled fractions per row"): critic-gradient variance 1.0x, 1.4x, 1.5x
+  exact per-row IQN's at N = 7, 51, 100, against 74-79x with one set shared by the batch; quantiles at
   all P pool fractions are one (C, B, E) x (C, E, P) matmul per pass, whatever N: at N = 51, 1.46x
   (td3) and 1.23x (sac) QR's time per step, where P = 256 (variance 1.1x) costs td3 1.58x.
   `per-row` (IQN exactly: B x N embeddings, 5.8x sac_qr's time at N = 51) and `shared` (one set
