@@ -460,9 +460,11 @@ class ReplayBuffer:
         self.size = min(self.size + 1, self.capacity)
 
     def state_dict(self):
-        n = self.size
-        return {"ptr": self.ptr, "size": n, "obs": self.obs[:n], "next_obs": self.next_obs[:n],
-                "actions": self.actions[:n], "rewards": self.rewards[:n], "terminated": self.terminated[:n]}
+        # the filled rows as a CPU copy: torch.save of a slice writes its whole storage (the capacity),
+        # and a copy on the GPU would hold a second buffer there while it is saved
+        filled = {key: getattr(self, key)[: self.size].to("cpu", copy=True)
+                  for key in ["obs", "next_obs", "actions", "rewards", "terminated"]}
+        return {"ptr": self.ptr, "size": self.size, **filled}
 
     def load_state_dict(self, state):
         self.ptr, self.size = state["ptr"], state["size"]
@@ -516,6 +518,11 @@ def maybe_compile(fn, enabled: bool):
     return call
 
 
+# ---------------------------------------------------------------------------------------------
+# Plumbing (TRY NOT TO MODIFY): checkpoints, random states, flags, the run folder
+# ---------------------------------------------------------------------------------------------
+
+
 def save_atomic(obj, path):
     """torch.save to a temporary file, then rename: a kill during the save keeps the old file."""
     tmp = f"{path}.tmp"
@@ -523,20 +530,35 @@ def save_atomic(obj, path):
     os.replace(tmp, path)
 
 
-def rng_state() -> dict:
-    """Python, numpy and torch random states, in types that torch.load(weights_only=True) accepts."""
+def load_checkpoint(path) -> dict:
+    """checkpoint.pt with every tensor on the CPU, whichever device wrote it: the RNG states must be
+    CPU tensors (set_rng_state and .numpy() reject others), and load_state_dict copies the rest to
+    the training device. A GPU run's checkpoint so also resumes on a machine without that GPU."""
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def rng_state(device: torch.device) -> dict:
+    """Python, numpy and torch random states, in types that torch.load(weights_only=True) accepts;
+    on CUDA also the generator of the device in use, and of no other (get_rng_state_all would
+    initialise every GPU of the machine, even under --no-cuda)."""
     np_state = np.random.get_state()
-    return {"python": random.getstate(), "numpy_key": torch.from_numpy(np_state[1].copy()),
-            "numpy_rest": list(np_state[2:]), "torch": torch.get_rng_state(),
-            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []}
+    state = {"python": random.getstate(), "numpy_key": torch.from_numpy(np_state[1].copy()),
+             "numpy_rest": list(np_state[2:]), "torch": torch.get_rng_state()}
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
 
 
-def set_rng_state(state: dict):
+def set_rng_state(state: dict, device: torch.device):
+    """Restore rng_state's states; the CUDA one only on a CUDA run (a CPU run never drew from it)."""
     random.setstate(state["python"])
     np.random.set_state(("MT19937", state["numpy_key"].numpy(), *state["numpy_rest"]))
     torch.set_rng_state(state["torch"])
-    if state["cuda"] and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+    cuda = state.get("cuda")
+    if isinstance(cuda, list):  # older checkpoints: every visible GPU's state, device 0 first ([]: none)
+        cuda = cuda[0] if cuda else None
+    if cuda is not None and device.type == "cuda":
+        torch.cuda.set_rng_state(cuda, device)
 
 
 def check_args(args: Args):
@@ -626,9 +648,10 @@ def train(args: Args) -> dict:
     modules["actor_target"] = actor_target
     modules["fpn"], modules["fpn_opt"] = fpn, fpn_opt
 
+    # TRY NOT TO MODIFY (plumbing): checkpoint and resume of everything in `modules`
     def save_checkpoint(step, elapsed):
         state = {key: m.state_dict() for key, m in modules.items()}
-        save_atomic({**state, "step": step, "elapsed": elapsed, "rng": rng_state()}, ckpt_path)
+        save_atomic({**state, "step": step, "elapsed": elapsed, "rng": rng_state(device)}, ckpt_path)
 
     ckpt_path = os.path.join(run_dir, "checkpoint.pt")
     start_step, elapsed = 0, 0.0
@@ -637,11 +660,11 @@ def train(args: Args) -> dict:
         with open(summary_path) as f:
             return json.load(f)  # finished already: nothing to do
     if args.resume and os.path.exists(ckpt_path):
-        ckpt = torch.load(ckpt_path, map_location=device, weights_only=True)
+        ckpt = load_checkpoint(ckpt_path)
         for key, m in modules.items():
             m.load_state_dict(ckpt[key])
         start_step, elapsed = ckpt["step"], ckpt["elapsed"]
-        set_rng_state(ckpt["rng"])
+        set_rng_state(ckpt["rng"], device)
 
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump({**asdict(args), "algo": algo, "device": str(device)}, f, indent=2)
