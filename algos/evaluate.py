@@ -20,10 +20,10 @@ last row holds (computed on the CPU; a GPU-trained run's eval.csv came from GPU 
 
 Video: --video DIR writes one MP4 per episode (<algo>-episode-<i>.mp4, one frame after the reset
 and one per step) with gymnasium's RecordVideo on an environment made with render_mode="rgb_array"
-(PyBullet renders with its CPU renderer, headless). The scripts' make_env takes no render mode, so
-with --video the environment is checked by make_env and then made again here with the render mode
-and the same RecordEpisodeStatistics wrapper. RecordVideo writes with moviepy, which writes through
-imageio-ffmpeg: its PyPI wheel carries a static ffmpeg binary, so no system ffmpeg is needed
+(PyBullet renders with its CPU renderer, headless), which the script's make_env passes to gym.make:
+the recorded environment is the one the script trains on, with its checks and wrapper. RecordVideo
+writes with moviepy, which writes through imageio-ffmpeg: its PyPI wheel carries a static ffmpeg
+binary, so no system ffmpeg is needed
 (requirements.txt pins moviepy 2.2.1, the release gymnasium 1.4's RecordVideo is written against;
 it caps pillow below 12, hence pillow 11.3.0). Pendulum-v1 and the other classic-control tasks
 render with pygame, which is not a requirement: pip install pygame to record them.
@@ -131,18 +131,11 @@ def load_script(algo):
 
 
 def make_env(script, env_id: str, video_dir):
-    """The script's make_env; with a video folder the same environment rendering rgb_array frames."""
-    import gymnasium as gym
-
+    """The script's make_env; with a video folder it renders rgb_array frames."""
     try:
-        env = script.make_env(env_id)
+        return script.make_env(env_id, render_mode=None if video_dir is None else "rgb_array")
     except script.UserError as e:
         raise UserError(str(e)) from None
-    if video_dir is None:
-        return env
-    env.close()
-    # make_env has no render_mode parameter: its checks passed on this id, so only the rendering differs
-    return gym.wrappers.RecordEpisodeStatistics(gym.make(env_id, render_mode="rgb_array"))
 
 
 def run_episodes(script, actor, env, episodes: int, seed: int, device, video_dir=None, algo=""):

@@ -387,12 +387,13 @@ class Actor(nn.Module):
 # ---------------------------------------------------------------------------------------------
 
 
-def make_env(env_id: str) -> gym.Env:
-    """gym.make with the Bullet ids registered; a user mistake becomes a UserError."""
+def make_env(env_id: str, render_mode: Optional[str] = None) -> gym.Env:
+    """gym.make with the Bullet ids registered; a user mistake becomes a UserError. render_mode goes
+    to gym.make (algos/evaluate.py --video records with "rgb_array")."""
     import pybullet_envs_gymnasium  # noqa: F401  (registers HopperBulletEnv-v0 and friends)
 
     try:
-        env = gym.make(env_id)
+        env = gym.make(env_id, render_mode=render_mode)
     except (gym.error.Error, ImportError, ValueError) as e:
         raise UserError(f"unknown environment {env_id!r}: {e}") from None
     space = env.action_space
