@@ -5,7 +5,9 @@
 Each configuration trains for `--warmup` updates after `--learning-starts` random steps, then the
 rate is measured over the next `--measure` steps: environment step, acting and one update each,
 no evaluation. The scripts run one at a time, each in its own process, with the threads torch
-gives them (so every row sees the same machine). Prints a Markdown table; --output also writes it.
+gives them (so every row sees the same machine); the peers on the scripts' device (the GPU where
+there is one, unless --no-cuda is passed to the scripts). Prints a Markdown table; --output also
+writes it.
 """
 
 import argparse
@@ -46,8 +48,18 @@ def time_script(algo, env, n, learning_starts, warmup, measure, extra):
         return sps_between(os.path.join(tmp, "speed"), first, last)
 
 
-def time_peer(name, env_id, n, learning_starts, warmup, measure):
-    """SB3 SAC / TD3 or sb3-contrib TQC (2 critics, nothing truncated), same sizes as ours."""
+def scripts_device(extra) -> str:
+    """The device the scripts train on with the extra flags they get: "cuda" where torch sees a GPU
+    and --cuda (their default) holds, else "cpu". The peers run there too, so the rows compare."""
+    import torch
+
+    cuda_flags = [arg for arg in extra if arg in ("--cuda", "--no-cuda")]
+    wants_cuda = not cuda_flags or cuda_flags[-1] == "--cuda"
+    return "cuda" if wants_cuda and torch.cuda.is_available() else "cpu"
+
+
+def time_peer(name, env_id, n, learning_starts, warmup, measure, device):
+    """SB3 SAC / TD3 or sb3-contrib TQC (2 critics, nothing truncated), same sizes as ours, on `device`."""
     import gymnasium as gym
     import pybullet_envs_gymnasium  # noqa: F401
     import torch
@@ -64,7 +76,7 @@ def time_peer(name, env_id, n, learning_starts, warmup, measure):
                 self.times[self.num_timesteps] = time.perf_counter()
             return self.num_timesteps < last
 
-    kwargs = dict(learning_starts=learning_starts, batch_size=256, verbose=0, device="cpu",
+    kwargs = dict(learning_starts=learning_starts, batch_size=256, verbose=0, device=device,
                   policy_kwargs=dict(net_arch=[256, 256], activation_fn=torch.nn.Tanh))
     env = gym.make(env_id)
     if name == "sb3_sac":
@@ -97,6 +109,7 @@ def main():
         p.error("--learning-starts + --warmup and --measure must be multiples of 100 (the SPS logging interval)")
     ns = [int(n) for n in args.n_quantiles.split()]
     algos = args.algos.split()
+    device = scripts_device(extra)
     rows = {}
     for algo in algos:
         for n in ns:
@@ -112,13 +125,14 @@ def main():
                   "(pip install stable-baselines3==2.9.2 sb3-contrib==2.9.2); skipping them", file=sys.stderr)
         else:
             for name in ["sb3_td3", "sb3_sac"]:
-                peers[name] = time_peer(name, args.env, 0, args.learning_starts, args.warmup, args.peer_measure)
+                peers[name] = time_peer(name, args.env, 0, args.learning_starts, args.warmup, args.peer_measure, device)
                 print(f"{name}: {peers[name]:.1f} steps/s", file=sys.stderr, flush=True)
             for n in ns:
-                peers[f"tqc N={n}"] = time_peer("tqc", args.env, n, args.learning_starts, args.warmup, args.peer_measure)
+                peers[f"tqc N={n}"] = time_peer("tqc", args.env, n, args.learning_starts, args.warmup, args.peer_measure,
+                                                device)
                 print(f"tqc N={n}: {peers[f'tqc N={n}']:.1f} steps/s", file=sys.stderr, flush=True)
 
-    lines = [f"Steps/s on {args.env} (env step + acting + one update; batch 256, 2x256 networks, 2 critics)", "",
+    lines = [f"Steps/s on {args.env}, {device} (env step + acting + one update; batch 256, 2x256 networks, 2 critics)", "",
              "| script | " + " | ".join(f"N = {n}" for n in ns) + " |", "|---|" + "---|" * len(ns)]
     for algo in algos:
         lines.append(f"| {algo} | " + " | ".join(f"{rows[(algo, n)]:.1f}" for n in ns) + " |")

@@ -15,6 +15,8 @@ and summary.json when it has finished). The rules, the same locally and on SLURM
   sweep tries it again (and removes failed.json once it finishes);
 - a lock file (<run>/.lock, held while the run's process lives) keeps two sweeps from running the
   same run at once;
+- on a machine with several GPUs, a local sweep gives each run one of them (CUDA_VISIBLE_DEVICES,
+  the least busy, round robin; gpu_slots says how they are found);
 - OUTPUT_DIR/sweep.json records the settings every run of the folder shares (steps, evaluation,
   extra flags) and the runs asked for; a sweep with other settings into the same folder is refused,
   so one folder never mixes configurations.
@@ -204,19 +206,22 @@ class StopSignal:
 class Attempt:
     """One try of one run: its process, its log, and the bookkeeping when it ends."""
 
-    def __init__(self, run: Run, settings: Settings, threads: int, lock_fd: int):
-        self.run, self.run_dir = run, settings.run_dir(run)
+    def __init__(self, run: Run, settings: Settings, threads: int, lock_fd: int, gpu: str | None = None):
+        """gpu: the run's CUDA_VISIBLE_DEVICES (None: the sweep's environment, unchanged)."""
+        self.run, self.run_dir, self.gpu = run, settings.run_dir(run), gpu
         self.log_path = self.run_dir / "run.log"
         cmd = settings.command(run, threads)
+        env = None if gpu is None else {**os.environ, "CUDA_VISIBLE_DEVICES": gpu}
         self.log = open(self.log_path, "a")
         how = "resume from checkpoint.pt" if (self.run_dir / "checkpoint.pt").exists() else "start"
-        self.log.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {how}: {shlex.join(cmd)}\n")
+        where = "" if gpu is None else f"CUDA_VISIBLE_DEVICES={gpu} "
+        self.log.write(f"=== {time.strftime('%Y-%m-%d %H:%M:%S')} {how}: {where}{shlex.join(cmd)}\n")
         self.log.flush()
         self.start = time.time()
         # the child inherits the lock: it stays held while the run lives, even if this sweep dies
         try:
             self.proc = subprocess.Popen(cmd, stdout=self.log, stderr=subprocess.STDOUT,
-                                         stdin=subprocess.DEVNULL, pass_fds=(lock_fd,))
+                                         stdin=subprocess.DEVNULL, pass_fds=(lock_fd,), env=env)
         except OSError as e:
             raise UserError(f"cannot start {cmd[0]}: {e.strerror}") from None
         finally:
@@ -267,13 +272,51 @@ class Attempt:
 # ---------------------------------------------------------------------------------------------
 
 
-def run_local(runs: list, settings: Settings, jobs: int, threads: int) -> int:
-    """Run every unfinished run, `jobs` at a time. Returns the exit status of the sweep."""
+def gpu_slots(extra_args: list) -> list:
+    """The CUDA_VISIBLE_DEVICES values a local sweep spreads its runs over, one per GPU; [] (every
+    run inherits the sweep's environment) unless there are several GPUs for the scripts to use.
+
+    Several devices named in CUDA_VISIBLE_DEVICES are those; one named (or none, or the scripts
+    given --no-cuda) means no spreading. Unset, the GPUs are counted with `nvidia-smi -L` (a line
+    "GPU i: ..." per device, what CUDA enumerates then): milliseconds, where asking torch here would
+    import it (seconds) and initialise CUDA in the sweep's process. A machine without nvidia-smi (no
+    NVIDIA driver; ROCm) is not spread: set CUDA_VISIBLE_DEVICES=0,1,... there to spread it."""
+    cuda_flags = [arg for arg in extra_args if arg in ("--cuda", "--no-cuda")]
+    if cuda_flags and cuda_flags[-1] == "--no-cuda":
+        return []
+    visible = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if visible is not None:
+        devices = [device.strip() for device in visible.split(",") if device.strip()]
+        return devices if len(devices) > 1 else []
+    try:
+        listing = subprocess.run(["nvidia-smi", "-L"], capture_output=True, text=True, timeout=60)
+    except (OSError, subprocess.TimeoutExpired):
+        return []
+    if listing.returncode != 0:
+        return []
+    count = sum(1 for line in listing.stdout.splitlines() if line.startswith("GPU "))
+    return [str(i) for i in range(count)] if count > 1 else []
+
+
+def next_gpu(gpus: list, running: list, turn: int) -> int:
+    """Index in gpus of the next run's GPU: one with the fewest running runs, ties taken round robin
+    from `turn` (runs end at different times: plain turns would stack runs on one GPU)."""
+    order = [(turn + k) % len(gpus) for k in range(len(gpus))]
+    busy = [attempt.gpu for attempt in running]
+    return min(order, key=lambda i: busy.count(gpus[i]))
+
+
+def run_local(runs: list, settings: Settings, jobs: int, threads: int, gpus: list = ()) -> int:
+    """Run every unfinished run, `jobs` at a time, spread over `gpus` (gpu_slots) if any.
+    Returns the exit status of the sweep."""
     todo = [run for run in runs if run_state(settings.run_dir(run)) != "finished"]
     print(f"{len(runs)} runs: {len(runs) - len(todo)} finished already, {len(todo)} to run, "
           f"{jobs} at a time with {threads} torch thread(s) each; outputs in {settings.output_dir}", flush=True)
+    if gpus:
+        print(f"spread over {len(gpus)} GPUs: each run gets CUDA_VISIBLE_DEVICES={' or '.join(gpus)}", flush=True)
     ended = {"finished": [], "failed": [], "interrupted": [], "busy": []}
     running = []
+    turn = 0
     stop = StopSignal()
     while (todo or running) and not stop.name:
         while todo and len(running) < jobs and not stop.name:
@@ -284,8 +327,12 @@ def run_local(runs: list, settings: Settings, jobs: int, threads: int) -> int:
                 print(f"  skipped {run.name}: another sweep is running it", flush=True)
                 continue
             how = "resumed" if (settings.run_dir(run) / "checkpoint.pt").exists() else "started"
-            running.append(Attempt(run, settings, threads, lock_fd))
-            print(f"  {how} {run.name}", flush=True)
+            gpu = None
+            if gpus:
+                index = next_gpu(gpus, running, turn)
+                gpu, turn = gpus[index], index + 1
+            running.append(Attempt(run, settings, threads, lock_fd, gpu))
+            print(f"  {how} {run.name}" + ("" if gpu is None else f" on GPU {gpu}"), flush=True)
         for attempt in [a for a in running if a.proc.poll() is not None]:
             running.remove(attempt)
             state = attempt.finish(attempt.proc.returncode)
@@ -498,7 +545,7 @@ def main(argv=None) -> int:
     record_sweep(settings, runs)
     if args.slurm:
         return submit_slurm(args, runs, settings)
-    return run_local(runs, settings, jobs, threads)
+    return run_local(runs, settings, jobs, threads, gpu_slots(extra) if jobs > 1 else [])
 
 
 if __name__ == "__main__":
