@@ -1,0 +1,319 @@
+"""The GPU path: checkpoints that resume whichever device wrote them, sweeps spread over the GPUs,
+peers timed on the scripts' device.
+
+Most of it is testable without a GPU: what a checkpoint holds (CPU tensors, no CUDA random state,
+the replay buffer's filled rows only), and the loading of one written on a GPU (its tensors tagged
+with a CUDA device, as torch.save tags a GPU run's). The tests marked `needs_cuda` run the scripts
+on CUDA and skip, saying why, where torch sees no GPU.
+"""
+
+import csv
+import importlib.util
+import os
+import random
+import shutil
+import subprocess
+import sys
+import types
+
+import numpy as np
+import pytest
+import torch
+
+from tests.conftest import REPO_ROOT, tiny_for
+
+needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(),
+                                reason="needs a CUDA GPU: torch.cuda.is_available() is False here")
+
+BUFFER_KEYS = ["obs", "next_obs", "actions", "rewards", "terminated"]
+# The interrupted runs: Pendulum-v1, one checkpoint at CHECKPOINT_AT of STEPS, where the run stops
+# as a preempted one would; evaluations every EVAL_FREQ steps, so some rows come before the stop.
+STEPS, CHECKPOINT_AT, EVAL_FREQ = 200, 100, 50
+CUDA_STEPS, CUDA_CHECKPOINT_AT = 500, 250
+
+
+class StopAfterCheckpoint(Exception):
+    """Raised just after checkpoint.pt is written: the run dies there, as a preempted one does."""
+
+
+def run_args(algo, output_dir, **overrides) -> dict:
+    """Args of a tiny CPU run of `algo` (a module) that stops for good at STEPS; overrides win."""
+    args = dict(tiny_for(algo), env="Pendulum-v1", total_timesteps=STEPS, eval_freq=EVAL_FREQ,
+                checkpoint_freq=CHECKPOINT_AT, cuda=False, output_dir=str(output_dir), run_name="run")
+    return {**args, **overrides}
+
+
+def interrupted_run(module, args: dict):
+    """train(args) in this process, stopped right after its first checkpoint; returns the run folder."""
+    save_atomic = module.save_atomic
+
+    def save_then_stop(obj, path):
+        save_atomic(obj, path)
+        if os.path.basename(path) == "checkpoint.pt":
+            raise StopAfterCheckpoint
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(module, "save_atomic", save_then_stop)
+        with pytest.raises(StopAfterCheckpoint):
+            module.train(module.Args(**args))
+    return os.path.join(args["output_dir"], args["run_name"])
+
+
+def tensors(obj, where="checkpoint"):
+    """(path, tensor) for every tensor in a nest of dicts, lists and tuples."""
+    if isinstance(obj, torch.Tensor):
+        yield where, obj
+    elif isinstance(obj, dict):
+        for key, value in obj.items():
+            yield from tensors(value, f"{where}[{key!r}]")
+    elif isinstance(obj, (list, tuple)):
+        for i, value in enumerate(obj):
+            yield from tensors(value, f"{where}[{i}]")
+
+
+def save_as_from_cuda(obj, path):
+    """torch.save with every storage tagged "cuda:0", as a GPU run's checkpoint is: loading it
+    without a map_location needs that GPU."""
+    registry = torch.serialization._package_registry
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(torch.serialization, "_package_registry",
+                   [(-1, lambda storage: "cuda:0", lambda storage, location: None), *registry])
+        torch.save(obj, path)
+
+
+def read_rows(path):
+    with open(path, newline="") as f:
+        return [row for row in csv.reader(f)][1:]
+
+
+@pytest.fixture(scope="module")
+def cpu_checkpoint(algo, tmp_path_factory):
+    """A CPU run of `algo` stopped just after its checkpoint at CHECKPOINT_AT: (args, run folder)."""
+    args = run_args(algo, tmp_path_factory.mktemp("stopped"))
+    return args, interrupted_run(algo, args)
+
+
+# ---------------------------------------------------------------------------------------------
+# On the CPU: what a checkpoint holds, and how it loads
+# ---------------------------------------------------------------------------------------------
+
+
+def test_cpu_checkpoint_holds_cpu_tensors_and_no_cuda_state(cpu_checkpoint):
+    _, run_dir = cpu_checkpoint
+    ckpt = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)  # each tensor where it was saved
+    assert ckpt["step"] == CHECKPOINT_AT
+    found = list(tensors(ckpt))
+    assert len(found) > 10
+    assert [where for where, t in found if t.device.type != "cpu"] == []
+    assert "cuda" not in ckpt["rng"]  # a CPU run draws nothing from a CUDA generator
+
+
+def test_checkpoint_holds_only_the_filled_rows_of_the_buffer(cpu_checkpoint):
+    _, run_dir = cpu_checkpoint
+    rb = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)["rb"]
+    assert rb["size"] == CHECKPOINT_AT < STEPS  # the capacity is STEPS: half of it is empty
+    for key in BUFFER_KEYS:
+        t = rb[key]
+        assert t.shape[0] == rb["size"], key
+        # a slice saved as such brings its whole storage, the empty rows too
+        assert t.untyped_storage().nbytes() == t.numel() * t.element_size(), key
+
+
+def test_load_checkpoint_maps_a_gpu_checkpoint_to_the_cpu(algo, cpu_checkpoint, tmp_path):
+    _, run_dir = cpu_checkpoint
+    saved = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)
+    path = tmp_path / "checkpoint.pt"
+    save_as_from_cuda(saved, path)
+    if not torch.cuda.is_available():  # the file does name a CUDA device
+        with pytest.raises(RuntimeError, match="CUDA"):
+            torch.load(path, weights_only=True)
+    loaded = algo.load_checkpoint(path)
+    assert [where for where, t in tensors(loaded) if t.device.type != "cpu"] == []
+    for (where, a), (_, b) in zip(tensors(saved), tensors(loaded), strict=True):
+        assert torch.equal(a, b), where
+    algo.set_rng_state(loaded["rng"], torch.device("cpu"))  # CPU tensors: accepted as they are
+
+
+def test_a_gpu_checkpoint_resumes_on_the_cpu(algo, cpu_checkpoint, tmp_path, run_script):
+    # as a requeued SLURM task on a node without the GPU that wrote the checkpoint
+    args, run_dir = cpu_checkpoint
+    shutil.copytree(run_dir, tmp_path / "run")
+    ckpt_path = tmp_path / "run" / "checkpoint.pt"
+    save_as_from_cuda(torch.load(ckpt_path, weights_only=True), ckpt_path)
+    before = read_rows(tmp_path / "run" / "eval.csv")
+    assert [int(row[0]) for row in before] == [50, 100]
+
+    proc = run_script(algo, **dict(args, output_dir=str(tmp_path), resume=True))
+    assert proc.returncode == 0, proc.stderr
+    rows = read_rows(tmp_path / "run" / "eval.csv")
+    assert [int(row[0]) for row in rows] == [50, 100, 150, 200]
+    assert rows[:2] == before  # wall times included: kept from before the stop, not run again
+    assert not ckpt_path.exists() and (tmp_path / "run" / "summary.json").exists()
+
+
+def test_rng_state_round_trip_and_old_checkpoints(algo, tmp_path):
+    cpu = torch.device("cpu")
+    state = algo.rng_state(cpu)
+    assert "cuda" not in state
+    draws = (random.random(), np.random.rand(), torch.rand(3))
+    torch.save(state, tmp_path / "rng.pt")
+    # the saved state, and the form of checkpoints before it: a list of the GPUs' states, [] without CUDA
+    for restored in [algo.load_checkpoint(tmp_path / "rng.pt"), dict(state, cuda=[])]:
+        algo.set_rng_state(restored, cpu)
+        again = (random.random(), np.random.rand(), torch.rand(3))
+        assert again[:2] == draws[:2]
+        assert torch.equal(again[2], draws[2])
+
+
+# ---------------------------------------------------------------------------------------------
+# Sweeps over several GPUs, and the peers' device in bench/speed.py
+# ---------------------------------------------------------------------------------------------
+
+# Stands in for the interpreter of the runs: says which GPUs it was given, and finishes its run.
+FAKE_PYTHON = """#!/bin/bash
+echo "CUDA_VISIBLE_DEVICES=${CUDA_VISIBLE_DEVICES-unset}"
+while [ $# -gt 0 ]; do
+  case "$1" in --output-dir) out=$2 ;; --run-name) name=$2 ;; esac
+  shift
+done
+echo '{}' > "$out/$name/summary.json"
+"""
+# nvidia-smi -L of a machine with two GPUs, one of them split into MIG instances
+TWO_GPUS = "GPU 0: NVIDIA H100 80GB HBM3 (UUID: GPU-a)\n  MIG 3g.40gb Device 0: (UUID: MIG-b)\n" \
+           "GPU 1: NVIDIA H100 80GB HBM3 (UUID: GPU-c)\n"
+
+
+def executable(path, text):
+    path.write_text(text)
+    path.chmod(0o755)
+    return path
+
+
+@pytest.mark.parametrize("visible, smi_output, extra, expected", [
+    (None, TWO_GPUS, [], ["0", "1", "0", "1"]),  # four runs at once: two per GPU
+    ("3,5", None, [], ["3", "5", "3", "5"]),  # the devices named, not nvidia-smi's
+    ("1", TWO_GPUS, [], ["1"] * 4),  # restricted to one: every run inherits it
+    (None, "GPU 0: NVIDIA H100 (UUID: GPU-a)\n", [], ["unset"] * 4),
+    (None, None, [], ["unset"] * 4),  # nvidia-smi fails: no driver
+    (None, TWO_GPUS, ["--", "--no-cuda"], ["unset"] * 4),
+], ids=["two-gpus", "visible-list", "visible-one", "one-gpu", "no-driver", "no-cuda"])
+def test_local_sweep_spreads_runs_over_gpus(visible, smi_output, extra, expected, tmp_path):
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    python = executable(tmp_path / "python", FAKE_PYTHON)
+    executable(bin_dir / "nvidia-smi", "#!/bin/bash\n" + (f"printf '{smi_output}'\n" if smi_output else
+                                                         "echo 'NVIDIA-SMI has failed' >&2; exit 9\n"))
+    env = {**os.environ, "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}"}
+    env.pop("CUDA_VISIBLE_DEVICES", None)
+    if visible is not None:
+        env["CUDA_VISIBLE_DEVICES"] = visible
+    out = tmp_path / "sweep"
+    proc = subprocess.run([sys.executable, str(REPO_ROOT / "bench" / "sweep.py"), "--python", str(python),
+                           "--algos", "td3_qr", "--envs", "Pendulum-v1", "--n-quantiles", "7", "--seeds", "4",
+                           "--jobs", "4", "--total-timesteps", "10", "--output-dir", str(out), *extra],
+                          capture_output=True, text=True, env=env, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    seen = []
+    for seed in range(1, 5):
+        log = (out / f"Pendulum-v1__td3_qr__N7__s{seed}" / "run.log").read_text()
+        seen += [line.split("=", 1)[1] for line in log.splitlines() if line.startswith("CUDA_VISIBLE_DEVICES=")]
+    assert seen == expected
+
+
+def test_next_gpu_takes_the_least_busy_then_round_robin():
+    sweep = load_bench("sweep")
+    gpus = ["0", "1", "2"]
+    running = lambda *on: [types.SimpleNamespace(gpu=g) for g in on]  # noqa: E731
+    assert sweep.next_gpu(gpus, running(), 0) == 0
+    assert sweep.next_gpu(gpus, running("0"), 1) == 1
+    assert sweep.next_gpu(gpus, running("0", "2"), 0) == 1  # GPU 1 is free
+    assert sweep.next_gpu(gpus, running("1"), 1) == 2  # a tie of 0 and 2: the turn is at 1, so 2
+    assert sweep.next_gpu(gpus, running("1"), 0) == 0
+
+
+def load_bench(name):
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", REPO_ROOT / "bench" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look the module up here
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_speed_times_the_peers_on_the_scripts_device(monkeypatch):
+    speed = load_bench("speed")
+    default = "cuda" if torch.cuda.is_available() else "cpu"
+    assert speed.scripts_device([]) == default
+    assert speed.scripts_device(["--no-cuda"]) == "cpu"
+    assert speed.scripts_device(["--no-cuda", "--hidden-dim", "64", "--cuda"]) == default
+
+    # time_peer hands SB3 the device (stable-baselines3 need not be installed: stand-ins)
+    class Built(Exception):
+        pass
+
+    class FakeAlgo:
+        def __init__(self, policy, env, **kwargs):
+            raise Built(kwargs)
+
+    sb3 = types.ModuleType("stable_baselines3")
+    sb3.TD3 = FakeAlgo
+    callbacks = types.ModuleType("stable_baselines3.common.callbacks")
+    callbacks.BaseCallback = object
+    for name, module in [("stable_baselines3", sb3), ("stable_baselines3.common", types.ModuleType("c")),
+                         ("stable_baselines3.common.callbacks", callbacks)]:
+        monkeypatch.setitem(sys.modules, name, module)
+    for device in ["cpu", "cuda"]:
+        with pytest.raises(Built) as built:
+            speed.time_peer("sb3_td3", "Pendulum-v1", 0, 100, 100, 100, device)
+        assert built.value.args[0]["device"] == device
+
+
+# ---------------------------------------------------------------------------------------------
+# On a GPU: a CUDA run, stopped and resumed, and its model on the CPU
+# ---------------------------------------------------------------------------------------------
+
+
+@needs_cuda
+def test_cuda_run_resumes_and_its_model_loads_on_the_cpu(algo, tmp_path, run_script):
+    args = run_args(algo, tmp_path, cuda=True, total_timesteps=CUDA_STEPS, eval_freq=CUDA_CHECKPOINT_AT,
+                    checkpoint_freq=CUDA_CHECKPOINT_AT)
+    run_dir = interrupted_run(algo, args)
+    ckpt_path = os.path.join(run_dir, "checkpoint.pt")
+    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=True)
+    cuda_state = ckpt["rng"]["cuda"]  # the generator of the device in use, and no list of all GPUs
+    assert isinstance(cuda_state, torch.Tensor) and cuda_state.dtype == torch.uint8
+    rb = torch.load(ckpt_path, weights_only=True)["rb"]  # each tensor where it was saved
+    for key in BUFFER_KEYS:
+        t = rb[key]
+        assert t.device.type == "cpu" and t.shape[0] == CUDA_CHECKPOINT_AT, key
+        assert t.untyped_storage().nbytes() == t.numel() * t.element_size(), key
+    assert [where for where, t in tensors(algo.load_checkpoint(ckpt_path)) if t.device.type != "cpu"] == []
+
+    proc = run_script(algo, **dict(args, resume=True))
+    assert proc.returncode == 0, proc.stderr
+    assert [int(row[0]) for row in read_rows(os.path.join(run_dir, "eval.csv"))] == [250, 500]
+    assert os.path.exists(os.path.join(run_dir, "summary.json")) and not os.path.exists(ckpt_path)
+    with open(os.path.join(run_dir, "config.json")) as f:
+        assert '"device": "cuda"' in f.read()
+
+    model = torch.load(os.path.join(run_dir, "model.pt"), map_location="cpu", weights_only=True)
+    actor = algo.Actor(model["obs_dim"], model["act_dim"], model["hidden_dim"])
+    actor.load_state_dict(model["actor"])
+    with torch.no_grad():
+        action = actor.act(torch.zeros(4, model["obs_dim"]))
+    assert action.shape == (4, model["act_dim"]) and torch.isfinite(action).all()
+    # written as CPU tensors: it loads where there is no GPU, without a map_location
+    unmapped = torch.load(os.path.join(run_dir, "model.pt"), weights_only=True)
+    assert [where for where, t in tensors(unmapped) if t.device.type != "cpu"] == []
+
+
+@needs_cuda
+def test_cuda_rng_state_is_that_of_the_device_in_use(algo):
+    device = torch.device("cuda")
+    state = algo.rng_state(device)
+    assert state["cuda"].device.type == "cpu"
+    draws = torch.rand(3, device=device)
+    algo.set_rng_state(state, device)
+    assert torch.equal(torch.rand(3, device=device), draws)
+    # the old form, a list of every GPU's state, restores device 0's
+    algo.set_rng_state(dict(state, cuda=[state["cuda"]]), device)
+    assert torch.equal(torch.rand(3, device=device), draws)
