@@ -142,6 +142,10 @@ class Args:
     """show a progress bar (only when stderr is a terminal)"""
     log_freq: int = 100
     """write training scalars and steps/s every this many environment steps"""
+    capture_video: bool = False
+    """record the first episode of every --video-freq-th evaluation as videos/eval-step<step>-episode-<k>.mp4"""
+    video_freq: int = 10
+    """with --capture-video, record every this many evaluations (a rendered Hopper frame costs ~30x a step)"""
 
 
 class UserError(Exception):
@@ -452,6 +456,17 @@ def to_env_action(action: np.ndarray, space: gym.spaces.Box) -> np.ndarray:
     return space.low + (action + 1.0) * 0.5 * (space.high - space.low)
 
 
+def check_renders(env: gym.Env, env_id: str):
+    """--capture-video needs frames: a task that cannot render (classic control without pygame)
+    stops the run now, with one line, not at its first evaluation."""
+    try:
+        env.reset()
+        env.render()
+    except gym.error.DependencyNotInstalled as e:
+        env.close()
+        raise UserError(f"--capture-video: {env_id} cannot render frames ({str(e).splitlines()[0]})") from None
+
+
 def evaluate(actor, env, episodes, device):
     """Mean and std of the return of `episodes` deterministic episodes."""
     returns = []
@@ -534,7 +549,7 @@ def set_rng_state(state: dict, device: torch.device):
 
 def check_args(args: Args):
     positive = ["n_quantiles", "total_timesteps", "buffer_size", "batch_size", "hidden_dim", "n_critics",
-                "embedding_dim", "n_cosines", "eval_freq", "eval_episodes", "log_freq", "checkpoint_freq"]
+                "embedding_dim", "n_cosines", "eval_freq", "eval_episodes", "log_freq", "checkpoint_freq", "video_freq"]
     for name in positive:
         if getattr(args, name) < 1:
             raise UserError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
@@ -586,7 +601,11 @@ def train(args: Args) -> dict:
     check_args(args)
     run_dir = open_run_dir(args, algo)  # first: a Bullet env prints a banner on stderr, before any later error
     try:
-        env, eval_env = make_env(args.env), make_env(args.env)
+        env = make_env(args.env)
+        # --capture-video: the evaluation environment also renders frames; its episodes are the same
+        eval_env = make_env(args.env, render_mode="rgb_array" if args.capture_video else None)
+        if args.capture_video:
+            check_renders(eval_env, args.env)
     except UserError:
         with contextlib.suppress(OSError):  # the fresh folder is empty: a rejected run leaves none
             os.rmdir(run_dir)
@@ -717,6 +736,10 @@ def train(args: Args) -> dict:
 
     # a resumed run starts a new episode: the simulator's state is not in the checkpoint
     eval_env.reset(seed=args.seed + 10_000 + start_step)
+    if args.capture_video:  # wrapped after the seeded reset: its episode k is the (k mod eval_episodes)-th of an evaluation
+        every = args.eval_episodes * args.video_freq
+        eval_env = gym.wrappers.RecordVideo(eval_env, os.path.join(run_dir, "videos"),
+                                            episode_trigger=lambda episode: episode % every == 0)
     obs, _ = env.reset(seed=args.seed + start_step)
     last_eval = (float(kept_rows[-1][1]), float(kept_rows[-1][2])) if kept_rows else (float("nan"), float("nan"))
     start = time.time() - elapsed
@@ -744,6 +767,8 @@ def train(args: Args) -> dict:
                 update(step)
 
             if step % args.eval_freq == 0 or step == args.total_timesteps:
+                if args.capture_video:
+                    eval_env.name_prefix = f"eval-step{step}"  # RecordVideo names the file when the episode starts
                 last_eval = evaluate(actor, eval_env, args.eval_episodes, device)
                 eval_csv.writerow([step, f"{last_eval[0]:.4f}", f"{last_eval[1]:.4f}", f"{time.time() - start:.2f}"])
                 eval_file.flush()
