@@ -141,6 +141,12 @@ class Args:
     """record the first episode of every --video-freq-th evaluation as videos/eval-step<step>-episode-<k>.mp4"""
     video_freq: int = 10
     """with --capture-video, record every this many evaluations (a rendered Hopper frame costs ~30x a step)"""
+    track: bool = False
+    """log the run to Weights & Biases: config, every TensorBoard scalar, the videos (pip install -r requirements-track.txt)"""
+    wandb_project_name: str = "distributional-td3-sac"
+    """the Weights & Biases project of --track"""
+    wandb_entity: Optional[str] = None
+    """the Weights & Biases entity (user or team) of --track (default: yours)"""
 
 
 class UserError(Exception):
@@ -585,6 +591,26 @@ def set_rng_state(state: dict, device: torch.device):
         torch.cuda.set_rng_state(cuda, device)
 
 
+def start_tracking(args: Args, algo: str, run_dir: str):
+    """--track: a Weights & Biases run that mirrors every TensorBoard scalar (sync_tensorboard, so it
+    must start before the SummaryWriter); wandb, an optional dependency, is imported only with --track."""
+    import wandb
+
+    return wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                      config={**asdict(args), "algo": algo}, name=os.path.basename(run_dir), dir=run_dir,
+                      save_code=True)
+
+
+def track_new_videos(tracker, video_dir: str, logged: set):
+    """--track with --capture-video: send the MP4s RecordVideo has finished since the last call."""
+    import wandb
+
+    for name in sorted(os.listdir(video_dir)) if os.path.isdir(video_dir) else []:
+        if name.endswith(".mp4") and name not in logged:
+            tracker.log({"videos/eval": wandb.Video(os.path.join(video_dir, name), format="mp4")})
+            logged.add(name)
+
+
 def check_args(args: Args):
     positive = ["n_quantiles", "total_timesteps", "buffer_size", "batch_size", "hidden_dim", "n_critics",
                 "eval_freq", "eval_episodes", "log_freq", "checkpoint_freq", "embedding_dim", "n_cosines",
@@ -605,6 +631,11 @@ def check_args(args: Args):
         raise UserError(f"--alpha must not be negative, got {args.alpha}")
     if args.entropy_coef < 0:
         raise UserError(f"--entropy-coef must not be negative, got {args.entropy_coef}")
+    if args.track:  # before the run folder exists: a missing optional dependency leaves nothing behind
+        try:
+            import wandb  # noqa: F401
+        except ImportError:
+            raise UserError("--track needs wandb, an optional dependency: pip install -r requirements-track.txt") from None
     if args.resume and not args.run_name:
         raise UserError("--resume needs --run-name: the folder to continue")
 
@@ -704,6 +735,8 @@ def train(args: Args) -> dict:
         with open(eval_path, newline="") as f:
             kept_rows = [row for row in csv.reader(f)][1:]
         kept_rows = [row for row in kept_rows if row and int(row[0]) <= start_step]
+    tracker = start_tracking(args, algo, run_dir) if args.track else None
+    tracked_videos = set()
     # purge_step hides TensorBoard events a killed run wrote after its checkpoint
     writer = SummaryWriter(run_dir, purge_step=start_step + 1 if start_step else None)
     eval_file = open(eval_path, "w", newline="")
@@ -840,6 +873,8 @@ def train(args: Args) -> dict:
                 if fractions is not None and fractions.numel():
                     writer.add_histogram("values/fractions", fractions.cpu(), step)
                 save_model(os.path.join(run_dir, "model.pt"))
+                if tracker is not None and args.capture_video:
+                    track_new_videos(tracker, os.path.join(run_dir, "videos"), tracked_videos)
                 bar.set_postfix(eval=f"{last_eval[0]:.1f}")
             if step % args.log_freq == 0:
                 writer.add_scalar("charts/SPS", step / (time.time() - start), step)
@@ -851,7 +886,11 @@ def train(args: Args) -> dict:
         writer.close()
         eval_file.close()
         env.close()
-        eval_env.close()
+        eval_env.close()  # RecordVideo writes its last video here
+        if tracker is not None:
+            if args.capture_video:
+                track_new_videos(tracker, os.path.join(run_dir, "videos"), tracked_videos)
+            tracker.finish()
     summary = {"final_mean_return": last_eval[0], "final_std_return": last_eval[1], "run_dir": run_dir,
                "steps": args.total_timesteps, "wall_time": time.time() - start, "algo": algo, "env": args.env,
                "n_quantiles": args.n_quantiles, "seed": args.seed}
