@@ -441,7 +441,8 @@ def make_env(env_id: str, render_mode: Optional[str] = None) -> gym.Env:
     import pybullet_envs_gymnasium  # noqa: F401  (registers HopperBulletEnv-v0 and friends)
 
     try:
-        env = gym.make(env_id, render_mode=render_mode)
+        # only when asked: a custom env class need not take render_mode
+        env = gym.make(env_id, **({"render_mode": render_mode} if render_mode else {}))
     except (gym.error.Error, ImportError, ValueError) as e:
         raise UserError(f"unknown environment {env_id!r}: {e}") from None
     space = env.action_space
