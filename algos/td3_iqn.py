@@ -30,8 +30,8 @@ Choices the paper leaves open, and ours (one line of why each):
 - Sampled fractions are clamped into [eps, 1 - eps] (eps = 2^-23): torch.rand can return exactly 0.
 - Merge: the features psi(s, a) (the second hidden layer's output, width E) times the fraction
   embedding phi(tau), element-wise, right before the linear output layer (E -> 1) (IQN merges one
-  hidden layer earlier): then merge and output are one batched matmul (C, B, E) x (C, E, N), as
-  costly as QR's output layer, and no hidden layer runs B x N times.
+  hidden layer earlier): then merge and output are one batched matmul (C, B, E) x (C, E, P) at
+  the P pool fractions (N when shared), and no hidden layer runs B x N times.
 - Embedding width E = 256 = the hidden width (--embedding-dim): the paper's 3136 is the size of the
   Atari IQN conv features (7 x 7 x 64), which a 2 x 256 MLP has no counterpart of.
 - Fraction embedding phi_c(tau) = ReLU(W_c cos(pi i tau) + b_c), i = 0..63, one per critic, as IQN.
