@@ -22,7 +22,8 @@ Choices the paper leaves open, and ours (one line of why each):
   distribution the target critic describes (a biased target), and each critic is regressed onto the
   other's levels at its own fractions; `--target-atom-weights width` weights atom j by its step's
   width tau'_{j+1} - tau'_j instead of 1/N, which makes the target that staircase, whatever
-  fractions either critic uses (README, "Target atom weights").
+  fractions either critic uses (README, "Sampled fractions per row (IQN) and target atom weights
+  (FQF)").
 - Critic loss: each critic's quantile Huber loss at its own tau_hat (detached: the FPN learns from
   the W1 gradient alone), summed over the critics (as SB3 and CleanRL sum the two MSE losses).
 - FPN loss: sum_i dW1/dtau_i * tau_i over the inner fractions (F^-1 detached) minus 0.05 times the

@@ -512,7 +512,7 @@ def iqm_markdown(rows: list, last_evals: int, reps: int, normalisers: dict) -> s
              f"median.", ""]
     for env in sorted({r["env"] for r in rows}, key=lambda e: (e == ALL_ENVS, e)):
         if env == ALL_ENVS:
-            lines += [f"## All environments, normalised", "",
+            lines += ["## All environments, normalised", "",
                       "Per environment (score - low) / (high - low); low: the mean first evaluation of all its "
                       "runs (the untrained actor), high: the best evaluation of any of its runs: " +
                       "; ".join(f"{e} {lo:.1f} to {hi:.1f}" for e, (lo, hi) in normalisers.items()) + ".", ""]

@@ -94,12 +94,16 @@ def _script_name(name_or_module) -> str:
     return name_or_module if isinstance(name_or_module, str) else Path(name_or_module.__file__).stem
 
 
-def _run_script(name, flags: list) -> subprocess.CompletedProcess:
-    name = _script_name(name)
+def _run_python(path, argv, pythonpath=()) -> subprocess.CompletedProcess:
+    """`python path *argv` from the repository root, with `pythonpath` and the root on PYTHONPATH."""
     env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT), *filter(None, [env.get("PYTHONPATH")])])
-    return subprocess.run([sys.executable, str(REPO_ROOT / "algos" / f"{name}.py"), *flags],
+    env["PYTHONPATH"] = os.pathsep.join([*map(str, pythonpath), str(REPO_ROOT), *filter(None, [env.get("PYTHONPATH")])])
+    return subprocess.run([sys.executable, str(path), *map(str, argv)],
                           cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT_S)
+
+
+def _run_script(name, flags: list, pythonpath=()) -> subprocess.CompletedProcess:
+    return _run_python(REPO_ROOT / "algos" / f"{_script_name(name)}.py", flags, pythonpath)
 
 
 @pytest.fixture(scope="session")
@@ -110,16 +114,25 @@ def run_script():
 
 
 @pytest.fixture(scope="session")
+def run_script_argv():
+    """run_script_argv(name, *argv, pythonpath=()) runs `python algos/<name>.py *argv` as run_script
+    does, with raw flags (bad values too) and `pythonpath` before the root (a stand-in module)."""
+    return lambda name, *argv, pythonpath=(): _run_script(name, list(argv), pythonpath)
+
+
+@pytest.fixture(scope="session")
 def run_evaluate():
     """run_evaluate(*argv) runs `python algos/evaluate.py *argv` as run_script runs a script."""
+    return lambda *argv: _run_python(REPO_ROOT / "algos" / "evaluate.py", argv)
 
-    def run(*argv):
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT), *filter(None, [env.get("PYTHONPATH")])])
-        return subprocess.run([sys.executable, str(REPO_ROOT / "algos" / "evaluate.py"), *map(str, argv)],
-                              cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT_S)
 
-    return run
+def load_bench(name: str):
+    """Import bench/<name>.py by path (its dataclasses look the module up in sys.modules)."""
+    spec = importlib.util.spec_from_file_location(f"bench_{name}", REPO_ROOT / "bench" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
 
 
 @pytest.fixture(scope="session")

@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.conftest import load_bench
+
 REPO_ROOT = Path(__file__).resolve().parent.parent
 BENCHMARK = REPO_ROOT / "benchmark.sh"
 START_SLURM = REPO_ROOT / "tests" / "slurm" / "start_slurm.sh"
@@ -433,12 +435,7 @@ def test_slurm_array_runs_the_sweep_and_requeued_tasks_resume(slurm, tmp_path):
 
 @pytest.fixture(scope="module")
 def plot_module():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("bench_plot", REPO_ROOT / "bench" / "plot.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_bench("plot")
 
 
 def fake_group(plot_module, env, algo, n, finals, first=0.0, best=None):

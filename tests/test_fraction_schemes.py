@@ -7,12 +7,12 @@ FQF's target atoms can weigh 1/N each (`equal`) or the width of their step (`wid
 `width` the target is the staircase distribution of the target critic.
 """
 
-import importlib.util
+import json
 
 import pytest
 import torch
 
-from tests.conftest import REPO_ROOT, load_algo
+from tests.conftest import load_algo, load_bench, tiny_for
 
 IQN_NAMES = ["td3_iqn", "sac_iqn"]
 FQF_NAMES = ["td3_fqf", "sac_fqf"]
@@ -154,18 +154,11 @@ def test_critic_paths_agree(name):
         torch.testing.assert_close(g_pool, g_row, atol=1e-10, rtol=0)
 
 
-def _variance_bench():
-    spec = importlib.util.spec_from_file_location("fraction_variance", REPO_ROOT / "bench" / "fraction_variance.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_gradient_variance_order():
     """The variance comparison of bench/fraction_variance.py on a small critic: a fixed, roughly
     calibrated critic and a fixed batch, many draws of the fractions; the variance of the critic
     gradient is about that of exact per-row IQN with the pool, and many times larger when shared."""
-    bench = _variance_bench()
+    bench = load_bench("fraction_variance")
     m = load_algo("sac_iqn")
     critic = bench.fitted_critic(m, hidden=32, embedding=32, fit_steps=150, batch=128, n=8)
     var = {s: bench.gradient_variance(m, critic, s, n=8, draws=80, batch=128, pool_size=256) for s in SCHEMES}
@@ -250,10 +243,6 @@ def test_equal_weights_are_the_default_loss(name):
     ("td3_fqf", dict(target_atom_weights="width")), ("sac_fqf", dict(target_atom_weights="width")),
 ])
 def test_flags_run_and_are_recorded(name, flags, run_script, tmp_path):
-    import json
-
-    from tests.conftest import tiny_for
-
     args = dict(tiny_for(name), env="Pendulum-v1", total_timesteps=150, eval_freq=150,
                 output_dir=tmp_path, run_name="run", **flags)
     proc = run_script(name, **args)
@@ -265,14 +254,15 @@ def test_flags_run_and_are_recorded(name, flags, run_script, tmp_path):
 
 
 @pytest.mark.parametrize("name,flag,value", [("sac_iqn", "--fraction-sampling", "rows"),
-                                             ("td3_iqn", "--fraction-pool", "0"),
                                              ("sac_fqf", "--target-atom-weights", "widths")])
-def test_bad_values_are_one_error(name, flag, value, tmp_path):
-    import subprocess
-    import sys
+def test_unknown_choice_is_refused(name, flag, value, run_script_argv, tmp_path):
+    """tyro refuses a value outside the choices (its own message, exit 2), before any run starts."""
+    proc = run_script_argv(name, "--env", "Pendulum-v1", "--output-dir", tmp_path, flag, value)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert value in proc.stderr
+    assert not any(tmp_path.iterdir())
 
-    proc = subprocess.run([sys.executable, str(REPO_ROOT / "algos" / f"{name}.py"), "--env", "Pendulum-v1",
-                           "--output-dir", str(tmp_path), flag, value], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2
-    assert "Traceback" not in proc.stderr
-    assert flag in proc.stderr or value in proc.stderr
+
+def test_empty_pool_is_one_error(run_script_argv, assert_error_exit, tmp_path):
+    proc = run_script_argv("td3_iqn", "--env", "Pendulum-v1", "--output-dir", tmp_path, "--fraction-pool", "0")
+    assert "--fraction-pool must be at least 1" in assert_error_exit(proc, code=2)

@@ -8,7 +8,6 @@ on CUDA and skip, saying why, where torch sees no GPU.
 """
 
 import csv
-import importlib.util
 import os
 import random
 import shutil
@@ -20,7 +19,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.conftest import REPO_ROOT, tiny_for
+from tests.conftest import REPO_ROOT, load_bench, tiny_for
 
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(),
                                 reason="needs a CUDA GPU: torch.cuda.is_available() is False here")
@@ -229,14 +228,6 @@ def test_next_gpu_takes_the_least_busy_then_round_robin():
     assert sweep.next_gpu(gpus, running("0", "2"), 0) == 1  # GPU 1 is free
     assert sweep.next_gpu(gpus, running("1"), 1) == 2  # a tie of 0 and 2: the turn is at 1, so 2
     assert sweep.next_gpu(gpus, running("1"), 0) == 0
-
-
-def load_bench(name):
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", REPO_ROOT / "bench" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look the module up here
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_speed_times_the_peers_on_the_scripts_device(monkeypatch):

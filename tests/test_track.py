@@ -4,7 +4,7 @@ import importlib.util
 
 import pytest
 
-from tests.conftest import tiny_for
+from tests.conftest import cli_flags, tiny_for
 
 TRACKED_TAGS = ["losses/critic_loss", "eval/mean_return", "charts/SPS"]
 
@@ -35,21 +35,12 @@ def test_offline_run_holds_config_and_scalars(name, env_id, capture, run_script,
     assert len(sent) == (2 if capture else 0), sent
 
 
-def test_without_wandb_one_error_and_no_folder(run_script, assert_error_exit, tmp_path):
+def test_without_wandb_one_error_and_no_folder(run_script_argv, assert_error_exit, tmp_path):
     fake = tmp_path / "fake"
     (fake / "wandb").mkdir(parents=True)  # a wandb whose import fails, as where it is not installed
     (fake / "wandb" / "__init__.py").write_text("raise ImportError('No module named wandb')\n")
-    import os
-    import subprocess
-    import sys
-
-    from tests.conftest import REPO_ROOT, cli_flags
-
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(fake), str(REPO_ROOT)]))
-    flags = cli_flags(**dict(tiny_for("sac_qr"), env="Pendulum-v1", total_timesteps=200, output_dir=str(tmp_path / "out"),
-                             run_name="r", track=True))
-    proc = subprocess.run([sys.executable, str(REPO_ROOT / "algos" / "sac_qr.py"), *flags], env=env,
-                          capture_output=True, text=True, timeout=120)
-    line = assert_error_exit(proc, code=2)
+    flags = cli_flags(**dict(tiny_for("sac_qr"), env="Pendulum-v1", total_timesteps=200,
+                             output_dir=str(tmp_path / "out"), run_name="r", track=True))
+    line = assert_error_exit(run_script_argv("sac_qr", *flags, pythonpath=[fake]), code=2)
     assert "--track" in line and "requirements-track.txt" in line
     assert not (tmp_path / "out" / "r").exists()
