@@ -53,6 +53,7 @@ Choices the paper leaves open, and ours (one line of why each):
 """
 
 import contextlib
+import copy
 import csv
 import json
 import math
@@ -131,7 +132,7 @@ class Args:
     cuda: bool = True
     """use the GPU when there is one"""
     compile: bool = True
-    """torch.compile the quantile Huber loss and the per-fraction critic (a one-off 20-60 s, then faster steps)"""
+    """torch.compile the whole update, as CUDA graphs on a GPU (a one-off 30-90 s, then faster steps)"""
     threads: int = 0
     """torch CPU threads (0: torch's default, one per core)"""
     progress: bool = True
@@ -323,6 +324,20 @@ def bellman_target(rewards, terminated, next_atoms, next_log_prob, alpha, gamma:
 # ---------------------------------------------------------------------------------------------
 
 
+def frozen_view(module: nn.Module, members: Optional[int] = None) -> nn.Module:
+    """`module` as a constant of a loss: a copy whose parameters are detached views of module's (the
+    same storage: every optimiser step and checkpoint load shows through; no gradient reaches them),
+    so gradients flow to its inputs only, without toggling requires_grad. members: only the first
+    `members` critics of every (C, ...) ensemble parameter."""
+    view = copy.deepcopy(module)
+    for name, p in module.named_parameters():
+        owner_name, _, attr = name.rpartition(".")
+        owner = view.get_submodule(owner_name)
+        del owner._parameters[attr]
+        owner.register_buffer(attr, p.detach()[:members], persistent=False)
+    return view
+
+
 class EnsembleLinear(nn.Module):
     """n parallel linear layers, applied with one batched matrix product: (n, B, in) -> (n, B, out).
 
@@ -363,7 +378,8 @@ class ImplicitQuantileCritics(nn.Module):
     def state_action_features(self, obs, action):
         """psi_c(s, a) of every critic: (B, obs), (B, act) -> (C, B, E)."""
         x = torch.cat([obs, action], dim=-1)
-        return self.features(x.expand(self.n_critics, *x.shape))
+        members = self.out.weight.shape[0]  # C, or fewer in a frozen_view(members=...)
+        return self.features(x.expand(members, *x.shape))
 
     def merge(self, features, embedding):
         """Hadamard merge and output layer, for fractions of each row's own:
@@ -460,41 +476,46 @@ def make_env(env_id: str, render_mode: Optional[str] = None) -> gym.Env:
 
 
 class ReplayBuffer:
-    """Transitions (s, a, r, s', terminated) on the training device, sampled uniformly."""
+    """Transitions (s, a, r, s', terminated) on the training device, sampled uniformly.
+
+    Each transition is one row [s, a, r, s', terminated] of one tensor: adding it is one copy (on
+    CUDA from pinned memory, without waiting for the GPU), sampling one gather.
+    """
+
+    FIELDS = ("obs", "actions", "rewards", "next_obs", "terminated")
 
     def __init__(self, capacity, obs_dim, act_dim, device):
         self.capacity, self.size, self.ptr = capacity, 0, 0
-        self.obs = torch.zeros(capacity, obs_dim, device=device)
-        self.next_obs = torch.zeros(capacity, obs_dim, device=device)
-        self.actions = torch.zeros(capacity, act_dim, device=device)
-        self.rewards = torch.zeros(capacity, device=device)
-        self.terminated = torch.zeros(capacity, device=device)
+        self.widths = [obs_dim, act_dim, 1, obs_dim, 1]  # the FIELDS' columns
+        self.data = torch.zeros(capacity, sum(self.widths), device=device)
+        self.pinned = self.data.device.type == "cuda"
 
     def add(self, obs, action, reward, next_obs, terminated):
-        i = self.ptr
-        self.obs[i] = torch.as_tensor(obs)
-        self.next_obs[i] = torch.as_tensor(next_obs)
-        self.actions[i] = torch.as_tensor(action)
-        self.rewards[i] = float(reward)
-        self.terminated[i] = float(terminated)
+        row = torch.from_numpy(np.concatenate([obs, action, [reward], next_obs, [terminated]], dtype=np.float32))
+        # a pinned copy per row: the caching host allocator reuses it only once the GPU has read it
+        self.data[self.ptr].copy_(row.pin_memory() if self.pinned else row, non_blocking=True)
         self.ptr = (self.ptr + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
+
+    def fields(self, rows):
+        """(obs, actions, rewards, next_obs, terminated) of rows (B, width): (B, S), (B, A), (B,), (B, S), (B,)."""
+        obs, actions, rewards, next_obs, terminated = rows.split(self.widths, dim=-1)
+        return obs, actions, rewards.squeeze(-1), next_obs, terminated.squeeze(-1)
 
     def state_dict(self):
         # the filled rows as a CPU copy: torch.save of a slice writes its whole storage (the capacity),
         # and a copy on the GPU would hold a second buffer there while it is saved
-        filled = {key: getattr(self, key)[: self.size].to("cpu", copy=True)
-                  for key in ["obs", "next_obs", "actions", "rewards", "terminated"]}
-        return {"ptr": self.ptr, "size": self.size, **filled}
+        filled = self.fields(self.data[: self.size].to("cpu", copy=True))
+        return {"ptr": self.ptr, "size": self.size, **{key: x.clone() for key, x in zip(self.FIELDS, filled)}}
 
     def load_state_dict(self, state):
         self.ptr, self.size = state["ptr"], state["size"]
-        for key in ["obs", "next_obs", "actions", "rewards", "terminated"]:
-            getattr(self, key)[: self.size] = state[key]
+        columns = [state[key].reshape(self.size, -1) for key in self.FIELDS]
+        self.data[: self.size] = torch.cat(columns, dim=-1).to(self.data.device)
 
     def sample(self, batch_size):
-        idx = torch.randint(self.size, (batch_size,), device=self.obs.device)
-        return self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.terminated[idx]
+        idx = torch.randint(self.size, (batch_size,), device=self.data.device)
+        return self.fields(self.data[idx])
 
 
 def to_env_action(action: np.ndarray, space: gym.spaces.Box) -> np.ndarray:
@@ -529,11 +550,12 @@ def evaluate(actor, env, episodes, device):
     return float(np.mean(returns)), float(np.std(returns))
 
 
-def maybe_compile(fn, enabled: bool):
-    """torch.compile(fn) if enabled; should compiling fail (no C++ compiler, say), fn itself, with a warning."""
+def maybe_compile(fn, enabled: bool, cuda_graphs: bool = False):
+    """torch.compile(fn) if enabled, with mode="reduce-overhead" (CUDA graphs: the whole function one
+    launch) when cuda_graphs; should compiling fail (no C++ compiler, say), fn itself, with a warning."""
     if not enabled:
         return fn
-    compiled = torch.compile(fn, dynamic=False)
+    compiled = torch.compile(fn, dynamic=False, mode="reduce-overhead" if cuda_graphs else None)
 
     def call(*args):
         nonlocal compiled
@@ -591,6 +613,24 @@ def set_rng_state(state: dict, device: torch.device):
         cuda = cuda[0] if cuda else None
     if cuda is not None and device.type == "cuda":
         torch.cuda.set_rng_state(cuda, device)
+
+
+class NonFiniteFlag:
+    """The first step whose losses were not all finite, kept on the training device: recording costs
+    no host-device synchronisation; `check` reads it (at logging, evaluation and checkpoint steps)."""
+
+    def __init__(self, device):
+        self.step = torch.zeros((), dtype=torch.int64, device=device)  # 0: none so far
+
+    def record(self, step: int, *losses):
+        finite = torch.stack([loss.float() for loss in losses]).isfinite().all()
+        self.step = torch.where(finite | (self.step > 0), self.step, step)
+
+    def check(self):
+        """Stop the run (FloatingPointError, exit status 1) if a loss was ever non-finite."""
+        step = int(self.step)
+        if step:
+            raise FloatingPointError(f"non-finite loss at step {step}")
 
 
 def start_tracking(args: Args, algo: str, run_dir: str):
@@ -683,8 +723,6 @@ def train(args: Args) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
-    # inductor fuses the loss's pairwise (B, N, M) terms into one loop: README, Speed, has the gain
-    huber_terms = maybe_compile(quantile_huber_terms, args.compile)
 
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     actor = Actor(obs_dim, act_dim, args.hidden_dim).to(device)
@@ -693,15 +731,14 @@ def train(args: Args) -> dict:
     critic_target = ImplicitQuantileCritics(*critic_dims).to(device)
     critic_target.load_state_dict(critic.state_dict())
     critic_target.requires_grad_(False)
-    # the per-fraction embedding sets FQF's cost; inductor fuses its ReLU, product and sum
-    critic_quantiles, target_quantiles = maybe_compile(critic, args.compile), maybe_compile(critic_target, args.compile)
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.learning_rate)
-    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
+    capturable = device.type == "cuda"  # optimiser state on the GPU: no sync per step, and CUDA graphs capture it
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, capturable=capturable)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, capturable=capturable)
     fpn = FractionProposals(args.embedding_dim, args.n_quantiles, args.n_critics).to(device)
-    fpn_opt = torch.optim.RMSprop(fpn.parameters(), lr=args.fpn_learning_rate, alpha=0.95, eps=1e-5)
+    fpn_opt = torch.optim.RMSprop(fpn.parameters(), lr=args.fpn_learning_rate, alpha=0.95, eps=1e-5, capturable=capturable)
     target_entropy = -float(act_dim)
     log_alpha = torch.tensor(math.log(args.alpha) if args.alpha > 0 else -30.0, device=device, requires_grad=True)
-    alpha_opt = torch.optim.Adam([log_alpha], lr=args.learning_rate)
+    alpha_opt = torch.optim.Adam([log_alpha], lr=args.learning_rate, capturable=capturable)
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
 
     modules = {"actor": actor, "critic": critic, "critic_target": critic_target,
@@ -746,18 +783,21 @@ def train(args: Args) -> dict:
     eval_csv.writerows([["step", "mean_return", "std_return", "wall_time"], *kept_rows])
     eval_file.flush()
 
-    fractions = None  # the last batch's proposed fractions, for the histogram at each evaluation
+    # The update: three plain functions of the method, compiled whole under --compile (on a GPU as
+    # CUDA graphs). The batch is sampled outside them; they return device tensors, read only to log.
+    critic_params, target_params = list(critic.parameters()), list(critic_target.parameters())
+    frozen_critic = frozen_view(critic)
 
-    def update(step):
-        nonlocal fractions
-        obs, actions, rewards, next_obs, terminated = rb.sample(args.batch_size)
+    def update_critic(obs, actions, rewards, next_obs, terminated):
+        """One step of the critics (Adam, quantile Huber loss) and of the FPNs (RMSprop, fraction loss)
+        -> (critic loss, fraction loss, the inner fractions (C, B, N-1), logged values)."""
         alpha = log_alpha.exp().detach()
         with torch.no_grad():
             next_actions, next_log_prob = actor(next_obs)
             # each target critic at the fractions its FPN proposes for (s', a')
             next_features = critic_target.state_action_features(next_obs, next_actions)  # (C, B, E)
             next_taus, _ = fpn(next_features)  # (C, B, N+1)
-            next_quantiles = target_quantiles(next_features, midpoint_fractions(next_taus))  # (C, B, N)
+            next_quantiles = critic_target(next_features, midpoint_fractions(next_taus))  # (C, B, N)
             next_q = fqf_q_value(next_taus, next_quantiles)  # (C, B)
             next_atoms = lower_critic_atoms(next_quantiles, next_q)
             # `width`: each atom weighs its step's width, taken from the critic that supplies the atoms
@@ -766,59 +806,78 @@ def train(args: Args) -> dict:
         features = critic.state_action_features(obs, actions)  # (C, B, E)
         taus, entropy = fpn(features)  # (C, B, N+1), (C, B); the FPN sees the features detached
         tau_hats = midpoint_fractions(taus).detach()
-        quantiles = critic_quantiles(features, tau_hats)  # (C, B, N)
+        quantiles = critic(features, tau_hats)  # (C, B, N)
         # the sum over critics of each critic's loss: the function averages over its leading dims
-        critic_loss = quantile_huber_loss(quantiles, target, tau_hats, args.kappa, huber_terms, atom_weights) * args.n_critics
+        critic_loss = quantile_huber_loss(quantiles, target, tau_hats, args.kappa, target_weights=atom_weights) * args.n_critics
         with torch.no_grad():  # F^-1 at the inner fractions: only the FPN's gradient needs them
-            quantiles_at_taus = critic_quantiles(features, taus[..., 1:-1])  # (C, B, N-1)
+            quantiles_at_taus = critic(features, taus[..., 1:-1])  # (C, B, N-1)
         w1_gradient = fraction_gradient(quantiles_at_taus, quantiles)
         frac_loss = fraction_loss(taus, w1_gradient, entropy, args.entropy_coef) * args.n_critics
         critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        critic_opt.step()
         fpn_opt.zero_grad(set_to_none=True)
-        frac_loss.backward()
+        # one backward pass: the critic's loss reaches only the critic, the fraction loss only the FPNs
+        (critic_loss + frac_loss).backward()
+        critic_opt.step()
         fpn_opt.step()
-        fractions = taus[..., 1:-1].detach()
+        taus = taus.detach()
+        # what is logged: the mean Q, the proposals' entropy, and how far they moved from equal
+        # fractions (total variation 1/2 sum_i |p_i - 1/N|)
+        spread = 0.5 * (fraction_widths(taus) - 1 / args.n_quantiles).abs().sum(-1).mean()
+        logged = (fqf_q_value(taus, quantiles.detach()).mean(), entropy.detach().mean(), spread)
+        return critic_loss.detach(), frac_loss.detach(), taus[..., 1:-1], logged
 
-        # the critic is a constant of the actor's loss: skip its weight gradients
-        critic.requires_grad_(False)
+    def update_actor(obs):
+        """One Adam step of the actor on alpha log pi - min_k Q_k, one of alpha -> (actor loss, alpha loss)."""
+        alpha = log_alpha.exp().detach()
         pi_actions, log_prob = actor(obs)
-        pi_features = critic.state_action_features(obs, pi_actions)
+        # the critic is a constant of the actor's loss: its frozen view, no weight gradients
+        pi_features = frozen_critic.state_action_features(obs, pi_actions)  # (C, B, E)
         with torch.no_grad():  # the fractions are constants of the actor's loss
             pi_taus, _ = fpn(pi_features)
-        q_pi = fqf_q_value(pi_taus, critic_quantiles(pi_features, midpoint_fractions(pi_taus))).min(dim=0).values  # (B,)
+        q_pi = fqf_q_value(pi_taus, frozen_critic(pi_features, midpoint_fractions(pi_taus))).min(dim=0).values  # (B,)
         actor_loss = (alpha * log_prob - q_pi).mean()
         actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         actor_opt.step()
-        critic.requires_grad_(True)
-
-        alpha_loss = None
+        alpha_loss = -(log_alpha * (log_prob.detach() + target_entropy)).mean()
         if args.autotune:
-            alpha_loss = -(log_alpha * (log_prob.detach() + target_entropy)).mean()
             alpha_opt.zero_grad(set_to_none=True)
             alpha_loss.backward()
             alpha_opt.step()
+        return actor_loss.detach(), alpha_loss.detach()
 
-        with torch.no_grad():
-            for p_target, p in zip(critic_target.parameters(), critic.parameters()):
-                p_target.lerp_(p, args.tau)
+    @torch.no_grad()
+    def update_target():
+        """Polyak averaging theta' <- theta' + tau (theta - theta'), one fused op over all parameters."""
+        torch._foreach_lerp_(target_params, critic_params, args.tau)
 
-        if not (torch.isfinite(critic_loss) and torch.isfinite(actor_loss) and torch.isfinite(frac_loss)):
-            raise FloatingPointError(f"non-finite loss at step {step}: critic {critic_loss.item()}, actor {actor_loss.item()}, "
-                                     f"fraction {frac_loss.item()}")
+    # TRY NOT TO MODIFY (plumbing): compiling, the non-finite check, logging
+    cuda_graphs = args.compile and device.type == "cuda"
+    update_critic, update_actor, update_target = (maybe_compile(fn, args.compile, cuda_graphs)
+                                                  for fn in (update_critic, update_actor, update_target))
+    nonfinite = NonFiniteFlag(device)
+    fractions = None  # the last batch's proposed fractions, for the histogram at each evaluation
+
+    def update(step):
+        nonlocal fractions
+        batch = rb.sample(args.batch_size)
+        if cuda_graphs:  # the graphs' outputs of the last step are read by now: their memory may be reused
+            torch.compiler.cudagraph_mark_step_begin()
+        critic_loss, frac_loss, inner_taus, (q_mean, entropy, spread) = update_critic(*batch)
+        fractions = inner_taus.clone()  # kept for the histogram: a CUDA graph's output lives one step
+        actor_loss, alpha_loss = update_actor(batch[0])
+        update_target()
+        nonfinite.record(step, critic_loss, frac_loss, actor_loss)
         if step % args.log_freq == 0:
+            nonfinite.check()
             writer.add_scalar("losses/critic_loss", critic_loss.item(), step)
             writer.add_scalar("losses/actor_loss", actor_loss.item(), step)
-            writer.add_scalar("values/q_mean", fqf_q_value(taus, quantiles).mean().item(), step)
+            writer.add_scalar("values/q_mean", q_mean.item(), step)
             writer.add_scalar("losses/fraction_loss", frac_loss.item(), step)
-            writer.add_scalar("values/fraction_entropy", entropy.mean().item(), step)
-            # how far the proposals moved from equal fractions: total variation 1/2 sum_i |p_i - 1/N|
-            spread = 0.5 * (fraction_widths(taus.detach()) - 1 / args.n_quantiles).abs().sum(-1).mean()
+            writer.add_scalar("values/fraction_entropy", entropy.item(), step)
             writer.add_scalar("values/fraction_tv_from_uniform", spread.item(), step)
-            writer.add_scalar("losses/alpha", alpha.item(), step)
-            if alpha_loss is not None:
+            writer.add_scalar("losses/alpha", log_alpha.exp().item(), step)
+            if args.autotune:
                 writer.add_scalar("losses/alpha_loss", alpha_loss.item(), step)
 
     def save_model(path):
@@ -865,6 +924,7 @@ def train(args: Args) -> dict:
                 update(step)
 
             if step % args.eval_freq == 0 or step == args.total_timesteps:
+                nonfinite.check()  # a non-finite update must not reach model.pt or the checkpoint
                 if args.capture_video:
                     eval_env.name_prefix = f"eval-step{step}"  # RecordVideo names the file when the episode starts
                 last_eval = evaluate(actor, eval_env, args.eval_episodes, device)
@@ -881,6 +941,7 @@ def train(args: Args) -> dict:
             if step % args.log_freq == 0:
                 writer.add_scalar("charts/SPS", step / (time.time() - start), step)
             if step % args.checkpoint_freq == 0 and step < args.total_timesteps:
+                nonfinite.check()  # a non-finite update must not reach model.pt or the checkpoint
                 save_checkpoint(step, time.time() - start)
             bar.update(1)
     finally:

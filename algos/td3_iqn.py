@@ -52,6 +52,7 @@ Choices the paper leaves open, and ours (one line of why each):
 """
 
 import contextlib
+import copy
 import csv
 import json
 import math
@@ -135,7 +136,7 @@ class Args:
     cuda: bool = True
     """use the GPU when there is one"""
     compile: bool = True
-    """torch.compile the quantile Huber loss (a one-off 20-60 s, then faster steps)"""
+    """torch.compile the whole update, as CUDA graphs on a GPU (a one-off 30-90 s, then faster steps)"""
     threads: int = 0
     """torch CPU threads (0: torch's default, one per core)"""
     progress: bool = True
@@ -296,6 +297,20 @@ def bellman_target(rewards, terminated, next_atoms, gamma: float):
 # ---------------------------------------------------------------------------------------------
 
 
+def frozen_view(module: nn.Module, members: Optional[int] = None) -> nn.Module:
+    """`module` as a constant of a loss: a copy whose parameters are detached views of module's (the
+    same storage: every optimiser step and checkpoint load shows through; no gradient reaches them),
+    so gradients flow to its inputs only, without toggling requires_grad. members: only the first
+    `members` critics of every (C, ...) ensemble parameter."""
+    view = copy.deepcopy(module)
+    for name, p in module.named_parameters():
+        owner_name, _, attr = name.rpartition(".")
+        owner = view.get_submodule(owner_name)
+        del owner._parameters[attr]
+        owner.register_buffer(attr, p.detach()[:members], persistent=False)
+    return view
+
+
 class EnsembleLinear(nn.Module):
     """n parallel linear layers, applied with one batched matrix product: (n, B, in) -> (n, B, out).
 
@@ -363,15 +378,16 @@ class ImplicitQuantileCritics(nn.Module):
             taus (B, N)                         each row its own (B x N embeddings).
         """
         x = torch.cat([obs, action], dim=-1)
-        features = self.features(x.expand(self.n_critics, *x.shape))  # (C, B, E)
+        members = self.out.weight.shape[0]  # C, or fewer in a frozen_view(members=...)
+        features = self.features(x.expand(members, *x.shape))  # (C, B, E)
         cosines = cosine_features(taus, self.n_cosines)  # (N, n_cosines) or (B, N, n_cosines)
         if taus.dim() == 2:
             flat = cosines.flatten(0, 1)  # (B * N, n_cosines)
-            embedding = self.fraction_embedding(flat.expand(self.n_critics, *flat.shape))  # (C, B * N, E)
+            embedding = self.fraction_embedding(flat.expand(members, *flat.shape))  # (C, B * N, E)
             return self.merge_per_row(features, embedding.unflatten(1, taus.shape))
-        embedding = self.fraction_embedding(cosines.expand(self.n_critics, *cosines.shape))  # (C, N, E)
+        embedding = self.fraction_embedding(cosines.expand(members, *cosines.shape))  # (C, N, E)
         quantiles = self.merge(features, embedding)  # (C, B, N), or (C, B, P) at a pool
-        return quantiles if index is None else quantiles.gather(-1, index.expand(self.n_critics, *index.shape))
+        return quantiles if index is None else quantiles.gather(-1, index.expand(members, *index.shape))
 
 
 class Actor(nn.Module):
@@ -421,41 +437,46 @@ def make_env(env_id: str, render_mode: Optional[str] = None) -> gym.Env:
 
 
 class ReplayBuffer:
-    """Transitions (s, a, r, s', terminated) on the training device, sampled uniformly."""
+    """Transitions (s, a, r, s', terminated) on the training device, sampled uniformly.
+
+    Each transition is one row [s, a, r, s', terminated] of one tensor: adding it is one copy (on
+    CUDA from pinned memory, without waiting for the GPU), sampling one gather.
+    """
+
+    FIELDS = ("obs", "actions", "rewards", "next_obs", "terminated")
 
     def __init__(self, capacity, obs_dim, act_dim, device):
         self.capacity, self.size, self.ptr = capacity, 0, 0
-        self.obs = torch.zeros(capacity, obs_dim, device=device)
-        self.next_obs = torch.zeros(capacity, obs_dim, device=device)
-        self.actions = torch.zeros(capacity, act_dim, device=device)
-        self.rewards = torch.zeros(capacity, device=device)
-        self.terminated = torch.zeros(capacity, device=device)
+        self.widths = [obs_dim, act_dim, 1, obs_dim, 1]  # the FIELDS' columns
+        self.data = torch.zeros(capacity, sum(self.widths), device=device)
+        self.pinned = self.data.device.type == "cuda"
 
     def add(self, obs, action, reward, next_obs, terminated):
-        i = self.ptr
-        self.obs[i] = torch.as_tensor(obs)
-        self.next_obs[i] = torch.as_tensor(next_obs)
-        self.actions[i] = torch.as_tensor(action)
-        self.rewards[i] = float(reward)
-        self.terminated[i] = float(terminated)
+        row = torch.from_numpy(np.concatenate([obs, action, [reward], next_obs, [terminated]], dtype=np.float32))
+        # a pinned copy per row: the caching host allocator reuses it only once the GPU has read it
+        self.data[self.ptr].copy_(row.pin_memory() if self.pinned else row, non_blocking=True)
         self.ptr = (self.ptr + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
+
+    def fields(self, rows):
+        """(obs, actions, rewards, next_obs, terminated) of rows (B, width): (B, S), (B, A), (B,), (B, S), (B,)."""
+        obs, actions, rewards, next_obs, terminated = rows.split(self.widths, dim=-1)
+        return obs, actions, rewards.squeeze(-1), next_obs, terminated.squeeze(-1)
 
     def state_dict(self):
         # the filled rows as a CPU copy: torch.save of a slice writes its whole storage (the capacity),
         # and a copy on the GPU would hold a second buffer there while it is saved
-        filled = {key: getattr(self, key)[: self.size].to("cpu", copy=True)
-                  for key in ["obs", "next_obs", "actions", "rewards", "terminated"]}
-        return {"ptr": self.ptr, "size": self.size, **filled}
+        filled = self.fields(self.data[: self.size].to("cpu", copy=True))
+        return {"ptr": self.ptr, "size": self.size, **{key: x.clone() for key, x in zip(self.FIELDS, filled)}}
 
     def load_state_dict(self, state):
         self.ptr, self.size = state["ptr"], state["size"]
-        for key in ["obs", "next_obs", "actions", "rewards", "terminated"]:
-            getattr(self, key)[: self.size] = state[key]
+        columns = [state[key].reshape(self.size, -1) for key in self.FIELDS]
+        self.data[: self.size] = torch.cat(columns, dim=-1).to(self.data.device)
 
     def sample(self, batch_size):
-        idx = torch.randint(self.size, (batch_size,), device=self.obs.device)
-        return self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.terminated[idx]
+        idx = torch.randint(self.size, (batch_size,), device=self.data.device)
+        return self.fields(self.data[idx])
 
 
 def to_env_action(action: np.ndarray, space: gym.spaces.Box) -> np.ndarray:
@@ -490,11 +511,12 @@ def evaluate(actor, env, episodes, device):
     return float(np.mean(returns)), float(np.std(returns))
 
 
-def maybe_compile(fn, enabled: bool):
-    """torch.compile(fn) if enabled; should compiling fail (no C++ compiler, say), fn itself, with a warning."""
+def maybe_compile(fn, enabled: bool, cuda_graphs: bool = False):
+    """torch.compile(fn) if enabled, with mode="reduce-overhead" (CUDA graphs: the whole function one
+    launch) when cuda_graphs; should compiling fail (no C++ compiler, say), fn itself, with a warning."""
     if not enabled:
         return fn
-    compiled = torch.compile(fn, dynamic=False)
+    compiled = torch.compile(fn, dynamic=False, mode="reduce-overhead" if cuda_graphs else None)
 
     def call(*args):
         nonlocal compiled
@@ -552,6 +574,24 @@ def set_rng_state(state: dict, device: torch.device):
         cuda = cuda[0] if cuda else None
     if cuda is not None and device.type == "cuda":
         torch.cuda.set_rng_state(cuda, device)
+
+
+class NonFiniteFlag:
+    """The first step whose losses were not all finite, kept on the training device: recording costs
+    no host-device synchronisation; `check` reads it (at logging, evaluation and checkpoint steps)."""
+
+    def __init__(self, device):
+        self.step = torch.zeros((), dtype=torch.int64, device=device)  # 0: none so far
+
+    def record(self, step: int, *losses):
+        finite = torch.stack([loss.float() for loss in losses]).isfinite().all()
+        self.step = torch.where(finite | (self.step > 0), self.step, step)
+
+    def check(self):
+        """Stop the run (FloatingPointError, exit status 1) if a loss was ever non-finite."""
+        step = int(self.step)
+        if step:
+            raise FloatingPointError(f"non-finite loss at step {step}")
 
 
 def start_tracking(args: Args, algo: str, run_dir: str):
@@ -649,8 +689,6 @@ def train(args: Args) -> dict:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
-    # inductor fuses the loss's pairwise (B, N, M) terms into one loop: README, Speed, has the gain
-    huber_terms = maybe_compile(quantile_huber_terms, args.compile)
 
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     actor = Actor(obs_dim, act_dim, args.hidden_dim).to(device)
@@ -663,8 +701,9 @@ def train(args: Args) -> dict:
                                             args.n_critics).to(device)
     critic_target.load_state_dict(critic.state_dict())
     critic_target.requires_grad_(False)
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.learning_rate)
-    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
+    capturable = device.type == "cuda"  # optimiser state on the GPU: no sync per step, and CUDA graphs capture it
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, capturable=capturable)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, capturable=capturable)
     n_target_quantiles = args.n_target_quantiles or args.n_quantiles  # N'
     n_policy_quantiles = args.n_policy_quantiles or args.n_quantiles  # K
 
@@ -711,11 +750,14 @@ def train(args: Args) -> dict:
     eval_csv.writerows([["step", "mean_return", "std_return", "wall_time"], *kept_rows])
     eval_file.flush()
 
-    actor_loss = None  # until the first delayed actor update
+    # The update: three plain functions of the method, compiled whole under --compile (on a GPU as
+    # CUDA graphs). The batch is sampled outside them; they return device tensors, read only to log.
+    online_params = list(critic.parameters()) + list(actor.parameters())
+    target_params = list(critic_target.parameters()) + list(actor_target.parameters())
+    first_critic = frozen_view(critic, members=1)
 
-    def update(step):
-        nonlocal actor_loss
-        obs, actions, rewards, next_obs, terminated = rb.sample(args.batch_size)
+    def update_critic(obs, actions, rewards, next_obs, terminated):
+        """One Adam step of the critics on the quantile Huber loss -> (loss, mean predicted quantile)."""
         with torch.no_grad():
             noise = (torch.randn_like(actions) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
             next_actions = (actor_target(next_obs) + noise).clamp(-1.0, 1.0)
@@ -726,35 +768,51 @@ def train(args: Args) -> dict:
         taus, index = fractions(args.n_quantiles)
         quantiles = critic(obs, actions, taus, index)  # (C, B, N)
         # the sum over critics of each critic's loss: the function averages over its leading dims
-        critic_loss = quantile_huber_loss(quantiles, target, row_fractions(taus, index), args.kappa,
-                                          huber_terms) * args.n_critics
+        critic_loss = quantile_huber_loss(quantiles, target, row_fractions(taus, index), args.kappa) * args.n_critics
         critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         critic_opt.step()
+        return critic_loss.detach(), quantiles.detach().mean()
 
+    def update_actor(obs):
+        """One Adam step of the actor on -Q_1(s, pi(s)), the first critic's mean -> the actor loss."""
+        # the first critic only, as a constant of the actor's loss: its frozen view, no weight gradients
+        actor_loss = -first_critic(obs, actor(obs), *fractions(n_policy_quantiles)).mean()
+        actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        actor_opt.step()
+        return actor_loss.detach()
+
+    @torch.no_grad()
+    def update_target():
+        """Polyak averaging theta' <- theta' + tau (theta - theta') of critics and actor, one fused op."""
+        torch._foreach_lerp_(target_params, online_params, args.tau)
+
+    # TRY NOT TO MODIFY (plumbing): compiling, the non-finite check, logging
+    cuda_graphs = args.compile and device.type == "cuda"
+    update_critic, update_actor, update_target = (maybe_compile(fn, args.compile, cuda_graphs)
+                                                  for fn in (update_critic, update_actor, update_target))
+    nonfinite = NonFiniteFlag(device)
+    actor_loss = None  # until the first delayed actor update
+
+    def update(step):
+        nonlocal actor_loss
+        batch = rb.sample(args.batch_size)
+        if cuda_graphs:  # the graphs' outputs of the last step are read by now: their memory may be reused
+            torch.compiler.cudagraph_mark_step_begin()
+        critic_loss, q_mean = update_critic(*batch)
         if step % args.policy_delay == 0:
-            # the critic is a constant of the actor's loss: skip its weight gradients
-            critic.requires_grad_(False)
-            actor_loss = -critic(obs, actor(obs), *fractions(n_policy_quantiles))[0].mean()
-            actor_opt.zero_grad(set_to_none=True)
-            actor_loss.backward()
-            actor_opt.step()
-            critic.requires_grad_(True)
-
-            with torch.no_grad():
-                for p_target, p in zip(critic_target.parameters(), critic.parameters()):
-                    p_target.lerp_(p, args.tau)
-                for p_target, p in zip(actor_target.parameters(), actor.parameters()):
-                    p_target.lerp_(p, args.tau)
-
-        if not (torch.isfinite(critic_loss) and (actor_loss is None or torch.isfinite(actor_loss))):
-            raise FloatingPointError(f"non-finite loss at step {step}: critic {critic_loss.item()}, "
-                                     f"actor {None if actor_loss is None else actor_loss.item()}")
+            actor_loss = update_actor(batch[0]).clone()  # kept for logging: a CUDA graph's output lives one step
+            update_target()
+            nonfinite.record(step, critic_loss, actor_loss)
+        else:
+            nonfinite.record(step, critic_loss)
         if step % args.log_freq == 0:
+            nonfinite.check()
             writer.add_scalar("losses/critic_loss", critic_loss.item(), step)
-            if actor_loss is not None:
+            if actor_loss is not None:  # the last actor update's
                 writer.add_scalar("losses/actor_loss", actor_loss.item(), step)
-            writer.add_scalar("values/q_mean", quantiles.mean().item(), step)
+            writer.add_scalar("values/q_mean", q_mean.item(), step)
 
     def save_model(path):
         def cpu(module):  # a model trained on a GPU loads on a machine without one
@@ -801,6 +859,7 @@ def train(args: Args) -> dict:
                 update(step)
 
             if step % args.eval_freq == 0 or step == args.total_timesteps:
+                nonfinite.check()  # a non-finite update must not reach model.pt or the checkpoint
                 if args.capture_video:
                     eval_env.name_prefix = f"eval-step{step}"  # RecordVideo names the file when the episode starts
                 last_eval = evaluate(actor, eval_env, args.eval_episodes, device)
@@ -815,6 +874,7 @@ def train(args: Args) -> dict:
             if step % args.log_freq == 0:
                 writer.add_scalar("charts/SPS", step / (time.time() - start), step)
             if step % args.checkpoint_freq == 0 and step < args.total_timesteps:
+                nonfinite.check()  # a non-finite update must not reach model.pt or the checkpoint
                 save_checkpoint(step, time.time() - start)
             bar.update(1)
     finally:

@@ -308,3 +308,40 @@ def test_cuda_rng_state_is_that_of_the_device_in_use(algo):
     # the old form, a list of every GPU's state, restores device 0's
     algo.set_rng_state(dict(state, cuda=[state["cuda"]]), device)
     assert torch.equal(torch.rand(3, device=device), draws)
+
+
+# Counts the host-device synchronisations of a whole CUDA run (torch's sync debug mode warns at each).
+SYNC_COUNTER = """
+import sys, warnings
+import torch
+sys.path.insert(0, sys.argv[1])
+module = __import__(sys.argv[2])
+args = module.Args(**eval(sys.argv[3]))
+count = 0
+def count_syncs(message, *rest, **kwargs):
+    global count
+    count += "synchroniz" in str(message)
+warnings.simplefilter("always")
+warnings.showwarning = count_syncs
+torch.cuda.set_sync_debug_mode("warn")
+module.train(args)
+print("SYNCS", count)
+"""
+
+
+@needs_cuda
+@pytest.mark.parametrize("compile", [False, True], ids=["eager", "compiled"])
+def test_cuda_update_steps_do_not_synchronise(algo, compile, tmp_path):
+    """200 more update steps may add at most the acting's two synchronisations per step (observation
+    in, action out): the update itself, its non-finite check and the replay buffer add none."""
+    counts = {}
+    for total in (300, 500):
+        args = dict(tiny_for(algo), env="Pendulum-v1", total_timesteps=total, learning_starts=100,
+                    eval_freq=10**6, log_freq=10**6, checkpoint_freq=10**6, cuda=True, compile=compile,
+                    output_dir=str(tmp_path), run_name=f"syncs{total}")
+        proc = subprocess.run([sys.executable, "-c", SYNC_COUNTER, str(REPO_ROOT / "algos"),
+                               algo.__name__.removeprefix("algos_"), repr(args)],
+                              capture_output=True, text=True, timeout=600, cwd=REPO_ROOT)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        counts[total] = int(proc.stdout.rsplit("SYNCS", 1)[1])
+    assert counts[500] - counts[300] <= 2 * 200, counts
