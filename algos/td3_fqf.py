@@ -780,6 +780,10 @@ def train(args: Args) -> dict:
 
     # The update: three plain functions of the method, compiled whole under --compile (on a GPU as
     # CUDA graphs). The batch is sampled outside them; they return device tensors, read only to log.
+    # The loss's pairwise (C, B, N, M) terms are compiled on their own and called from the update as
+    # one opaque op: inlined into its graph, inductor fused the target's computation into their loop
+    # (td3_iqn at N = 100: 17 against 45 steps/s).
+    huber_terms = torch.compiler.disable(maybe_compile(quantile_huber_terms, args.compile), recursive=False)
     online_params = list(critic.parameters()) + list(actor.parameters())
     target_params = list(critic_target.parameters()) + list(actor_target.parameters())
     first_critic, first_fpn = frozen_view(critic, members=1), frozen_view(fpn, members=1)
@@ -804,7 +808,7 @@ def train(args: Args) -> dict:
         tau_hats = midpoint_fractions(taus).detach()
         quantiles = critic(features, tau_hats)  # (C, B, N)
         # the sum over critics of each critic's loss: the function averages over its leading dims
-        critic_loss = quantile_huber_loss(quantiles, target, tau_hats, args.kappa, target_weights=atom_weights) * args.n_critics
+        critic_loss = quantile_huber_loss(quantiles, target, tau_hats, args.kappa, huber_terms, atom_weights) * args.n_critics
         with torch.no_grad():  # F^-1 at the inner fractions: only the FPN's gradient needs them
             quantiles_at_taus = critic(features, taus[..., 1:-1])  # (C, B, N-1)
         w1_gradient = fraction_gradient(quantiles_at_taus, quantiles)

@@ -619,6 +619,10 @@ def train(args: Args) -> dict:
 
     # The update: three plain functions of the method, compiled whole under --compile (on a GPU as
     # CUDA graphs). The batch is sampled outside them; they return device tensors, read only to log.
+    # The loss's pairwise (C, B, N, M) terms are compiled on their own and called from the update as
+    # one opaque op: inlined into its graph, inductor fused the target's computation into their loop
+    # (td3_iqn at N = 100: 17 against 45 steps/s).
+    huber_terms = torch.compiler.disable(maybe_compile(quantile_huber_terms, args.compile), recursive=False)
     online_params = list(critic.parameters()) + list(actor.parameters())
     target_params = list(critic_target.parameters()) + list(actor_target.parameters())
     first_critic = frozen_view(critic, members=1)
@@ -633,7 +637,7 @@ def train(args: Args) -> dict:
             target = bellman_target(rewards, terminated, next_atoms, args.gamma)
         quantiles = critic(obs, actions)  # (C, B, N)
         # the sum over critics of each critic's loss: the function averages over its leading dims
-        critic_loss = quantile_huber_loss(quantiles, target, taus, args.kappa) * args.n_critics
+        critic_loss = quantile_huber_loss(quantiles, target, taus, args.kappa, huber_terms) * args.n_critics
         critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         critic_opt.step()

@@ -53,7 +53,7 @@ def test_compile_failure_falls_back_to_eager_for_the_whole_update(monkeypatch, t
     summary = m.train(m.Args(**dict(tiny_for("sac_qr"), **SHORT, compile=True, output_dir=str(tmp_path), run_name="r")))
     assert np.isfinite(summary["final_mean_return"])
     err = capsys.readouterr().err
-    assert err.count("warning: --compile failed (RuntimeError: no C++ compiler found)") == 3, err  # three functions
+    assert err.count("warning: --compile failed (RuntimeError: no C++ compiler found)") == 4, err  # the three update functions and the loss terms
 
 
 @pytest.fixture(params=ALGOS, ids=ALGOS)
