@@ -31,10 +31,11 @@ TINY = dict(hidden_dim=32, batch_size=32, learning_starts=50, eval_episodes=1, n
 
 # End-to-end runs, one per (script, env), shared by all tests of tests/test_end_to_end.py.
 # Pendulum runs 1000 steps: five time-limit episode ends (every 200 steps); total_timesteps is not
-# a multiple of eval_freq on purpose. The Hopper runs take the default --compile path.
+# a multiple of eval_freq on purpose. All run eagerly: compiling the update costs 20-60 s a script,
+# and tests/test_compiled_update.py runs each script's whole loop compiled against eager.
 E2E_ENVS = {
     "Pendulum-v1": dict(total_timesteps=1000, eval_freq=300),
-    "HopperBulletEnv-v0": dict(total_timesteps=300, eval_freq=120, compile=True),
+    "HopperBulletEnv-v0": dict(total_timesteps=300, eval_freq=120),
 }
 SUBPROCESS_TIMEOUT_S = 300
 
