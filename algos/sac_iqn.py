@@ -424,13 +424,18 @@ class Actor(nn.Module):
 def make_env(env_id: str, render_mode: Optional[str] = None) -> gym.Env:
     """gym.make with the Bullet ids registered; a user mistake becomes a UserError. render_mode goes
     to gym.make (algos/evaluate.py --video records with "rgb_array")."""
-    import pybullet_envs_gymnasium  # noqa: F401  (registers HopperBulletEnv-v0 and friends)
-
+    try:
+        import pybullet_envs_gymnasium  # noqa: F401  (registers HopperBulletEnv-v0 and friends)
+    except ImportError:  # only the Bullet tasks need it (a GPU image may lack pybullet)
+        bullet_missing = True
+    else:
+        bullet_missing = False
     try:
         # only when asked: a custom env class need not take render_mode
         env = gym.make(env_id, **({"render_mode": render_mode} if render_mode else {}))
     except (gym.error.Error, ImportError, ValueError) as e:
-        raise UserError(f"unknown environment {env_id!r}: {e}") from None
+        hint = " (pybullet_envs_gymnasium is not installed)" if bullet_missing and "Bullet" in env_id else ""
+        raise UserError(f"unknown environment {env_id!r}{hint}: {e}") from None
     space = env.action_space
     if not isinstance(space, gym.spaces.Box):
         env.close()

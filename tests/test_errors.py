@@ -7,6 +7,7 @@ import re
 import pytest
 
 from tests import nan_env
+from tests.conftest import cli_flags
 
 
 @pytest.fixture
@@ -75,3 +76,17 @@ def test_non_finite_loss_stops_the_run(algo, tiny_args, run_script, assert_error
     assert header[:3] == ["step", "mean_return", "std_return"]
     assert [int(row[0]) for row in rows] == list(range(eval_freq, step, eval_freq))  # the evaluations before it
     assert (run_dir / "model.pt").is_file()  # saved at those evaluations
+
+
+def test_without_pybullet_only_the_bullet_tasks_are_missing(algo, tiny_args, run_script_argv, assert_error_exit, tmp_path):
+    """A machine without pybullet (a GPU image, say) still runs the other tasks; a Bullet id then gets
+    one error line that says what is missing."""
+    stand_in = tmp_path / "stand_in"
+    stand_in.mkdir()
+    (stand_in / "pybullet_envs_gymnasium.py").write_text('raise ImportError("No module named pybullet")\n')
+    name = algo.__name__.removeprefix("algos_")
+    flags = cli_flags(**dict(tiny_args, total_timesteps=60, eval_freq=60, output_dir=str(tmp_path / "runs")))
+    proc = run_script_argv(name, "--env", "Pendulum-v1", *flags, pythonpath=[stand_in])
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    proc = run_script_argv(name, "--env", "HopperBulletEnv-v0", *flags, pythonpath=[stand_in])
+    assert "pybullet_envs_gymnasium is not installed" in assert_error_exit(proc)
