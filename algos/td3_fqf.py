@@ -58,6 +58,7 @@ import contextlib
 import copy
 import csv
 import json
+import logging
 import math
 import os
 import random
@@ -556,6 +557,8 @@ def maybe_compile(fn, enabled: bool, cuda_graphs: bool = False):
     # on the CPU inductor's exp-based tanh runs 2x its default one (213 against 430 us for 2 x 256 x 256
     # floats on this project's AVX2 machine), within 2e-7 of torch.tanh; it changes no GPU code
     torch._inductor.config.cpp.use_decompose_tanh = True
+    # dynamo says, once a run, that it ignores the optimisers' profiler hooks: nothing to act on
+    logging.getLogger("torch._dynamo.variables.ctx_manager").setLevel(logging.ERROR)
     compiled = torch.compile(fn, dynamic=False, mode="reduce-overhead" if cuda_graphs else None)
 
     def call(*args):
