@@ -40,6 +40,13 @@ E2E_ENVS = {
 SUBPROCESS_TIMEOUT_S = 300
 
 
+def broken_compile(fn, **kwargs):
+    """A stand-in for torch.compile where compiling fails: the compiled function raises at its first call."""
+    def fail(*args):
+        raise RuntimeError("no C++ compiler found\nsecond line")
+    return fail
+
+
 def tiny_for(name) -> dict:
     """TINY for one script: the IQN and FQF critics also get a small fraction-embedding width."""
     return dict(TINY) if _script_name(name).endswith("_qr") else dict(TINY, embedding_dim=32)

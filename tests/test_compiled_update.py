@@ -7,7 +7,7 @@ import pytest
 import torch
 import torch._inductor.config
 
-from tests.conftest import ALGOS, load_algo, tiny_for
+from tests.conftest import ALGOS, broken_compile, load_algo, tiny_for
 
 # 20 updates after 50 random steps: the compiled and the eager run start from the same state (the
 # same seed) and must end with the same networks, up to float reassociation by inductor.
@@ -43,11 +43,6 @@ def test_compiled_update_matches_eager(name, read_scalars, tmp_path, capsys):
 def test_compile_failure_falls_back_to_eager_for_the_whole_update(monkeypatch, tmp_path, capsys):
     """Where compiling fails (no C++ compiler, say) the run goes on eagerly, warning once per function."""
     m = load_algo("sac_qr")
-
-    def broken_compile(fn, **kwargs):
-        def call(*args):
-            raise RuntimeError("no C++ compiler found\nsecond line")
-        return call
 
     monkeypatch.setattr(m.torch, "compile", broken_compile)
     summary = m.train(m.Args(**dict(tiny_for("sac_qr"), **SHORT, compile=True, output_dir=str(tmp_path), run_name="r")))

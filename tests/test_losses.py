@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 import torch
 
+from tests.conftest import broken_compile
+
 
 def naive_quantile_huber_loss(quantiles, target, taus, kappa):
     """The formula written out on the pairwise (..., B, N, M) tensor, differentiated by autograd."""
@@ -194,11 +196,6 @@ def test_compiled_loss_matches_eager(algo):
 
 
 def test_compile_failure_falls_back_to_eager(algo, monkeypatch, capsys):
-    def broken_compile(fn, **kwargs):
-        def fail(*args):
-            raise RuntimeError("no C++ compiler found\nsecond line")
-        return fail
-
     monkeypatch.setattr(algo.torch, "compile", broken_compile)
     terms = algo.maybe_compile(algo.quantile_huber_terms, True)
     quantiles, target, taus = random_case()
