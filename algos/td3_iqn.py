@@ -48,6 +48,12 @@ Choices the paper leaves open, and ours (one line of why each):
 - Default N = 25: between the paper's 7 and 51; its main result is that N barely matters.
 - Evaluation every 5000 steps by default (the paper: every 1000; benchmark.sh passes 1000): five
   deterministic episodes on Hopper cost about half as much time as 1000 training steps.
+- Risk (--risk, default neutral: the method as published): only the actor's objective takes the
+  distorted value Q_beta (Dabney et al. 2018's distortions of the fractions); the critics' loss and
+  the twin-critic choice of the target keep the mean Q, so the critics still learn the return
+  distribution of the policy, now a risk-sensitive one; evaluation runs the actor, so it follows.
+- Q_beta for IQN: the mean of the critic at beta(tau) for the actor's K fractions (as the IQN
+  paper), an unbiased estimate; the loss's and the target's fractions stay U(0, 1).
 - A time-limit end (truncated) bootstraps from the real final observation; only terminated stops it.
 """
 
@@ -123,6 +129,10 @@ class Args:
     """std of the target policy smoothing noise"""
     noise_clip: float = 0.5
     """the target policy smoothing noise is clipped to [-noise_clip, noise_clip]"""
+    risk: Literal["neutral", "cvar", "wang", "cpw", "power"] = "neutral"
+    """distortion of the fractions in the actor's objective, Q_beta (neutral: the mean, Q itself)"""
+    risk_param: Optional[float] = None
+    """eta of --risk (default: the IQN paper's cvar 0.25, wang -0.75, cpw 0.71, power -2.0)"""
     eval_freq: int = 5000
     """evaluate every this many environment steps"""
     eval_episodes: int = 5
@@ -292,6 +302,39 @@ def bellman_target(rewards, terminated, next_atoms, gamma: float):
     Only `terminated` stops bootstrapping: a time-limit end bootstraps.
     """
     return rewards.unsqueeze(-1) + gamma * (1 - terminated.unsqueeze(-1)) * next_atoms
+
+
+# Risk-sensitive policies (--risk): the actor maximises a distorted expectation of the return,
+# Q_beta(s, a) = E_{tau ~ U(0, 1)}[F^-1_{Z(s, a)}(beta(tau))]; what the critic learns is unchanged.
+
+RISK_PARAMS = {"cvar": 0.25, "wang": -0.75, "cpw": 0.71, "power": -2.0}  # --risk-param's defaults
+CPW_MIN = 0.28  # below it, cpw's beta is not increasing (not a distortion of fractions)
+
+
+def distortion(taus: torch.Tensor, risk: str, eta: float) -> torch.Tensor:
+    """The distortion beta of fractions (Dabney et al. 2018, IQN, "Risk-sensitive reinforcement learning"):
+
+        neutral  beta(tau) = tau
+        cvar     beta(tau) = eta * tau                                        eta in (0, 1]
+        wang     beta(tau) = Phi(Phi^-1(tau) + eta)                           eta < 0 averse, > 0 seeking
+        cpw      beta(tau) = tau^eta / (tau^eta + (1 - tau)^eta)^(1 / eta)    eta in [0.28, 10]
+        power    beta(tau) = tau^(1 / (1 + |eta|))         if eta >= 0        (seeking)
+                             1 - (1 - tau)^(1 / (1 + |eta|))  if eta < 0      (averse)
+
+    taus (...) in [0, 1] -> (...) in [0, 1], increasing, beta(0) = 0, beta(1) = 1.
+    """
+    if risk == "neutral":
+        return taus
+    if risk == "cvar":
+        return eta * taus
+    if risk == "wang":
+        return torch.special.ndtr(torch.special.ndtri(taus) + eta)
+    if risk == "cpw":
+        up, down = taus.pow(eta), (1 - taus).pow(eta)
+        return up / (up + down).pow(1 / eta)
+    if eta >= 0:
+        return taus.pow(1 / (1 + eta))
+    return 1 - (1 - taus).pow(1 / (1 - eta))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -626,6 +669,11 @@ def track_new_videos(tracker, video_dir: str, logged: set):
             logged.add(name)
 
 
+def risk_parameter(args: Args) -> Optional[float]:
+    """eta of --risk: --risk-param, else the distortion's default (None when neutral)."""
+    return args.risk_param if args.risk_param is not None else RISK_PARAMS.get(args.risk)
+
+
 def check_args(args: Args):
     positive = ["n_quantiles", "total_timesteps", "buffer_size", "batch_size", "hidden_dim", "n_critics",
                 "embedding_dim", "n_cosines", "eval_freq", "eval_episodes", "log_freq", "checkpoint_freq", "video_freq"]
@@ -651,6 +699,15 @@ def check_args(args: Args):
             raise UserError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
     if args.fraction_pool < 1:
         raise UserError(f"--fraction-pool must be at least 1, got {args.fraction_pool}")
+    if args.risk == "neutral" and args.risk_param is not None:
+        raise UserError("--risk-param needs a distortion: --risk cvar, wang, cpw or power")
+    eta = risk_parameter(args)
+    if eta is not None and not math.isfinite(eta):
+        raise UserError(f"--risk-param must be a finite number, got {eta}")
+    if args.risk == "cvar" and not 0 < eta <= 1:
+        raise UserError(f"--risk cvar needs --risk-param in (0, 1] (the share of the lower tail), got {eta}")
+    if args.risk == "cpw" and not CPW_MIN <= eta <= 10:
+        raise UserError(f"--risk cpw needs --risk-param in [{CPW_MIN}, 10] (below {CPW_MIN} its beta is not increasing), got {eta}")
     if args.track:  # before the run folder exists: a missing optional dependency leaves nothing behind
         try:
             import wandb  # noqa: F401
@@ -661,7 +718,8 @@ def check_args(args: Args):
 
 
 def open_run_dir(args: Args, algo: str) -> str:
-    name = args.run_name or f"{args.env.replace(':', '_').replace('/', '_')}__{algo}__N{args.n_quantiles}__s{args.seed}__{int(time.time())}"
+    risk_suffix = "" if args.risk == "neutral" else f"__{args.risk}{risk_parameter(args):g}"
+    name = args.run_name or f"{args.env.replace(':', '_').replace('/', '_')}__{algo}__N{args.n_quantiles}__s{args.seed}{risk_suffix}__{int(time.time())}"
     run_dir = os.path.join(args.output_dir, name)
     try:
         os.makedirs(run_dir, exist_ok=True)
@@ -721,7 +779,12 @@ def train(args: Args) -> dict:
 
     def fractions(n):  # (taus, index) of a fresh draw for one critic pass over a batch (--fraction-sampling)
         return draw_fractions(args.fraction_sampling, args.batch_size, n, args.fraction_pool, device)
+
+    def policy_fractions(n):  # the actor's: beta(tau) of a fresh draw (--risk; neutral: tau itself)
+        taus, index = fractions(n)
+        return distortion(taus, args.risk, risk_param), index
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
+    risk_param = risk_parameter(args)  # eta of --risk (None when neutral)
 
     modules = {"actor": actor, "critic": critic, "critic_target": critic_target,
                "actor_opt": actor_opt, "critic_opt": critic_opt, "rb": rb}
@@ -746,7 +809,7 @@ def train(args: Args) -> dict:
         set_rng_state(ckpt["rng"], device)
 
     with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump({**asdict(args), "algo": algo, "device": str(device)}, f, indent=2)
+        json.dump({**asdict(args), "risk_param": risk_param, "algo": algo, "device": str(device)}, f, indent=2)
     eval_path = os.path.join(run_dir, "eval.csv")
     kept_rows = []
     if start_step and os.path.exists(eval_path):
@@ -791,9 +854,9 @@ def train(args: Args) -> dict:
         return critic_loss.detach(), quantiles.detach().mean()
 
     def update_actor(obs):
-        """One Adam step of the actor on -Q_1(s, pi(s)), the first critic's mean -> the actor loss."""
+        """One Adam step of the actor on -Q_beta,1(s, pi(s)), the first critic's (distorted) mean -> the actor loss."""
         # the first critic only, as a constant of the actor's loss: its frozen view, no weight gradients
-        actor_loss = -first_critic(obs, actor(obs), *fractions(n_policy_quantiles)).mean()
+        actor_loss = -first_critic(obs, actor(obs), *policy_fractions(n_policy_quantiles)).mean()  # Q_beta
         actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         actor_opt.step()

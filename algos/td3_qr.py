@@ -25,6 +25,11 @@ Choices the paper leaves open, and ours (one line of why each):
 - Default N = 25: between the paper's 7 and 51; its main result is that N barely matters.
 - Evaluation every 5000 steps by default (the paper: every 1000; benchmark.sh passes 1000): five
   deterministic episodes on Hopper cost about half as much time as 1000 training steps.
+- Risk (--risk, default neutral: the method as published): only the actor's objective takes the
+  distorted value Q_beta (Dabney et al. 2018's distortions of the fractions); the critics' loss and
+  the twin-critic choice of the target keep the mean Q, so the critics still learn the return
+  distribution of the policy, now a risk-sensitive one; evaluation runs the actor, so it follows.
+- Q_beta on the fixed fractions: exact for the staircase, weights G((i+1)/N) - G(i/N), G = beta^-1.
 - A time-limit end (truncated) bootstraps from the real final observation; only terminated stops it.
 """
 
@@ -39,7 +44,7 @@ import random
 import sys
 import time
 from dataclasses import asdict, dataclass
-from typing import Optional
+from typing import Literal, Optional
 
 import gymnasium as gym
 import numpy as np
@@ -87,6 +92,10 @@ class Args:
     """std of the target policy smoothing noise"""
     noise_clip: float = 0.5
     """the target policy smoothing noise is clipped to [-noise_clip, noise_clip]"""
+    risk: Literal["neutral", "cvar", "wang", "cpw", "power"] = "neutral"
+    """distortion of the fractions in the actor's objective, Q_beta (neutral: the mean, Q itself)"""
+    risk_param: Optional[float] = None
+    """eta of --risk (default: the IQN paper's cvar 0.25, wang -0.75, cpw 0.71, power -2.0)"""
     eval_freq: int = 5000
     """evaluate every this many environment steps"""
     eval_episodes: int = 5
@@ -208,6 +217,92 @@ def bellman_target(rewards, terminated, next_atoms, gamma: float):
     Only `terminated` stops bootstrapping: a time-limit end bootstraps.
     """
     return rewards.unsqueeze(-1) + gamma * (1 - terminated.unsqueeze(-1)) * next_atoms
+
+
+# Risk-sensitive policies (--risk): the actor maximises a distorted expectation of the return,
+# Q_beta(s, a) = E_{tau ~ U(0, 1)}[F^-1_{Z(s, a)}(beta(tau))]; what the critic learns is unchanged.
+
+RISK_PARAMS = {"cvar": 0.25, "wang": -0.75, "cpw": 0.71, "power": -2.0}  # --risk-param's defaults
+CPW_MIN = 0.28  # below it, cpw's beta is not increasing (not a distortion of fractions)
+
+
+def distortion(taus: torch.Tensor, risk: str, eta: float) -> torch.Tensor:
+    """The distortion beta of fractions (Dabney et al. 2018, IQN, "Risk-sensitive reinforcement learning"):
+
+        neutral  beta(tau) = tau
+        cvar     beta(tau) = eta * tau                                        eta in (0, 1]
+        wang     beta(tau) = Phi(Phi^-1(tau) + eta)                           eta < 0 averse, > 0 seeking
+        cpw      beta(tau) = tau^eta / (tau^eta + (1 - tau)^eta)^(1 / eta)    eta in [0.28, 10]
+        power    beta(tau) = tau^(1 / (1 + |eta|))         if eta >= 0        (seeking)
+                             1 - (1 - tau)^(1 / (1 + |eta|))  if eta < 0      (averse)
+
+    taus (...) in [0, 1] -> (...) in [0, 1], increasing, beta(0) = 0, beta(1) = 1.
+    """
+    if risk == "neutral":
+        return taus
+    if risk == "cvar":
+        return eta * taus
+    if risk == "wang":
+        return torch.special.ndtr(torch.special.ndtri(taus) + eta)
+    if risk == "cpw":
+        up, down = taus.pow(eta), (1 - taus).pow(eta)
+        return up / (up + down).pow(1 / eta)
+    if eta >= 0:
+        return taus.pow(1 / (1 + eta))
+    return 1 - (1 - taus).pow(1 / (1 - eta))
+
+
+def distortion_inverse(u: torch.Tensor, risk: str, eta: float) -> torch.Tensor:
+    """G = beta^-1, the distribution function of beta(U), U ~ U(0, 1): P(beta(U) <= u) = G(u).
+
+        neutral  G(u) = u
+        cvar     G(u) = min(u / eta, 1)
+        wang     G(u) = Phi(Phi^-1(u) - eta)
+        cpw      G(u) = the t with beta(t) = u: bisection, 48 halvings in float64 (no closed form)
+        power    G(u) = u^(1 + |eta|) (eta >= 0),  1 - (1 - u)^(1 + |eta|) (eta < 0)
+
+    u (...) in [0, 1] -> (...) in [0, 1], with G(0) = 0 and G(1) = 1.
+    """
+    if risk == "neutral":
+        return u
+    if risk == "cvar":
+        return (u / eta).clamp(max=1.0)
+    if risk == "wang":
+        return torch.special.ndtr(torch.special.ndtri(u) - eta)
+    if risk == "power":
+        return u.pow(1 + eta) if eta >= 0 else 1 - (1 - u).pow(1 - eta)
+    target = u.double()
+    lo, hi = torch.zeros_like(target), torch.ones_like(target)
+    for _ in range(48):  # beta is increasing: keep the half whose ends straddle u
+        mid = (lo + hi) / 2
+        below = distortion(mid, "cpw", eta) < target
+        lo, hi = torch.where(below, mid, lo), torch.where(below, hi, mid)
+    t = torch.where(target <= 0, 0.0, torch.where(target >= 1, 1.0, (lo + hi) / 2))
+    return t.to(u.dtype)
+
+
+def staircase_weights(taus: torch.Tensor, risk: str, eta: float) -> torch.Tensor:
+    """The weight of each step of a staircase quantile function in Q_beta, exactly:
+
+        F^-1(v) = theta_i for v in [tau_i, tau_{i+1})   =>   Q_beta = sum_i w_i theta_i,
+        w_i = P(tau_i <= beta(U) < tau_{i+1}) = G(tau_{i+1}) - G(tau_i),  i = 0..N-1
+
+    taus (..., N+1) from tau_0 = 0 to tau_N = 1 -> (..., N), each w_i >= 0, summing to 1
+    (neutral: the widths tau_{i+1} - tau_i).
+    """
+    g = distortion_inverse(taus, risk, eta)
+    return g[..., 1:] - g[..., :-1]
+
+
+def risk_q_value(quantiles: torch.Tensor, weights: Optional[torch.Tensor]) -> torch.Tensor:
+    """Q_beta of the critics' staircases at the fixed fractions (steps [i / N, (i + 1) / N)):
+
+        Q_beta(s, a) = sum_i w_i theta_i(s, a),  w = staircase_weights(i / N)
+
+    quantiles (C, B, N), weights (N,) -> (C, B); weights None (--risk neutral): the mean of the
+    quantiles, Q itself.
+    """
+    return quantiles.mean(-1) if weights is None else (quantiles * weights).sum(-1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -500,6 +595,11 @@ def track_new_videos(tracker, video_dir: str, logged: set):
             logged.add(name)
 
 
+def risk_parameter(args: Args) -> Optional[float]:
+    """eta of --risk: --risk-param, else the distortion's default (None when neutral)."""
+    return args.risk_param if args.risk_param is not None else RISK_PARAMS.get(args.risk)
+
+
 def check_args(args: Args):
     positive = ["n_quantiles", "total_timesteps", "buffer_size", "batch_size", "hidden_dim", "n_critics",
                 "eval_freq", "eval_episodes", "log_freq", "checkpoint_freq", "video_freq"]
@@ -520,6 +620,15 @@ def check_args(args: Args):
     for name in ["exploration_noise", "policy_noise", "noise_clip"]:
         if getattr(args, name) < 0:
             raise UserError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
+    if args.risk == "neutral" and args.risk_param is not None:
+        raise UserError("--risk-param needs a distortion: --risk cvar, wang, cpw or power")
+    eta = risk_parameter(args)
+    if eta is not None and not math.isfinite(eta):
+        raise UserError(f"--risk-param must be a finite number, got {eta}")
+    if args.risk == "cvar" and not 0 < eta <= 1:
+        raise UserError(f"--risk cvar needs --risk-param in (0, 1] (the share of the lower tail), got {eta}")
+    if args.risk == "cpw" and not CPW_MIN <= eta <= 10:
+        raise UserError(f"--risk cpw needs --risk-param in [{CPW_MIN}, 10] (below {CPW_MIN} its beta is not increasing), got {eta}")
     if args.track:  # before the run folder exists: a missing optional dependency leaves nothing behind
         try:
             import wandb  # noqa: F401
@@ -530,7 +639,8 @@ def check_args(args: Args):
 
 
 def open_run_dir(args: Args, algo: str) -> str:
-    name = args.run_name or f"{args.env.replace(':', '_').replace('/', '_')}__{algo}__N{args.n_quantiles}__s{args.seed}__{int(time.time())}"
+    risk_suffix = "" if args.risk == "neutral" else f"__{args.risk}{risk_parameter(args):g}"
+    name = args.run_name or f"{args.env.replace(':', '_').replace('/', '_')}__{algo}__N{args.n_quantiles}__s{args.seed}{risk_suffix}__{int(time.time())}"
     run_dir = os.path.join(args.output_dir, name)
     try:
         os.makedirs(run_dir, exist_ok=True)
@@ -585,6 +695,9 @@ def train(args: Args) -> dict:
     critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, capturable=capturable)
     taus = fixed_fractions(args.n_quantiles, device)
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
+    risk_param = risk_parameter(args)  # eta of --risk (None when neutral)
+    edges = torch.arange(args.n_quantiles + 1, device=device) / args.n_quantiles  # the steps' ends i / N
+    risk_weights = None if args.risk == "neutral" else staircase_weights(edges, args.risk, risk_param)  # (N,)
 
     modules = {"actor": actor, "critic": critic, "critic_target": critic_target,
                "actor_opt": actor_opt, "critic_opt": critic_opt, "rb": rb}
@@ -609,7 +722,7 @@ def train(args: Args) -> dict:
         set_rng_state(ckpt["rng"], device)
 
     with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump({**asdict(args), "algo": algo, "device": str(device)}, f, indent=2)
+        json.dump({**asdict(args), "risk_param": risk_param, "algo": algo, "device": str(device)}, f, indent=2)
     eval_path = os.path.join(run_dir, "eval.csv")
     kept_rows = []
     if start_step and os.path.exists(eval_path):
@@ -652,9 +765,11 @@ def train(args: Args) -> dict:
         return critic_loss.detach(), quantiles.detach().mean()
 
     def update_actor(obs):
-        """One Adam step of the actor on -Q_1(s, pi(s)), the first critic's mean -> the actor loss."""
+        """One Adam step of the actor on -Q_beta,1(s, pi(s)), the first critic's (distorted) mean -> the actor loss."""
         # the first critic only, as a constant of the actor's loss: its frozen view, no weight gradients
-        actor_loss = -first_critic(obs, actor(obs)).mean()
+        quantiles = first_critic(obs, actor(obs))  # (1, B, N)
+        # neutral: the mean of all B x N quantiles, as before --risk (a mean of row means rounds differently)
+        actor_loss = -(quantiles.mean() if risk_weights is None else risk_q_value(quantiles, risk_weights).mean())  # Q_beta
         actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         actor_opt.step()
