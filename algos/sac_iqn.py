@@ -124,8 +124,8 @@ class Args:
     """entropy coefficient (its start value when autotuned)"""
     autotune: bool = True
     """tune alpha automatically towards the target entropy -dim(A)"""
-    risk: Literal["neutral", "cvar", "wang", "cpw", "power"] = "neutral"
-    """distortion of the fractions in the actor's objective, Q_beta (neutral: the mean, Q itself)"""
+    risk: str = "neutral"
+    """neutral, cvar, wang, cpw or power: the distortion of fractions in the actor's objective Q_beta (neutral: Q)"""
     risk_param: Optional[float] = None
     """eta of --risk (default: the IQN paper's cvar 0.25, wang -0.75, cpw 0.71, power -2.0)"""
     eval_freq: int = 5000
@@ -703,6 +703,8 @@ def check_args(args: Args):
         raise UserError(f"--alpha must not be negative, got {args.alpha}")
     if args.fraction_pool < 1:
         raise UserError(f"--fraction-pool must be at least 1, got {args.fraction_pool}")
+    if args.risk not in ("neutral", *RISK_PARAMS):  # checked here, not by tyro: one line, not a box
+        raise UserError(f"unknown --risk {args.risk!r}: choose neutral, cvar, wang, cpw or power")
     if args.risk == "neutral" and args.risk_param is not None:
         raise UserError("--risk-param needs a distortion: --risk cvar, wang, cpw or power")
     eta = risk_parameter(args)

@@ -129,8 +129,8 @@ class Args:
     """std of the target policy smoothing noise"""
     noise_clip: float = 0.5
     """the target policy smoothing noise is clipped to [-noise_clip, noise_clip]"""
-    risk: Literal["neutral", "cvar", "wang", "cpw", "power"] = "neutral"
-    """distortion of the fractions in the actor's objective, Q_beta (neutral: the mean, Q itself)"""
+    risk: str = "neutral"
+    """neutral, cvar, wang, cpw or power: the distortion of fractions in the actor's objective Q_beta (neutral: Q)"""
     risk_param: Optional[float] = None
     """eta of --risk (default: the IQN paper's cvar 0.25, wang -0.75, cpw 0.71, power -2.0)"""
     eval_freq: int = 5000
@@ -699,6 +699,8 @@ def check_args(args: Args):
             raise UserError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
     if args.fraction_pool < 1:
         raise UserError(f"--fraction-pool must be at least 1, got {args.fraction_pool}")
+    if args.risk not in ("neutral", *RISK_PARAMS):  # checked here, not by tyro: one line, not a box
+        raise UserError(f"unknown --risk {args.risk!r}: choose neutral, cvar, wang, cpw or power")
     if args.risk == "neutral" and args.risk_param is not None:
         raise UserError("--risk-param needs a distortion: --risk cvar, wang, cpw or power")
     eta = risk_parameter(args)

@@ -44,7 +44,7 @@ import random
 import sys
 import time
 from dataclasses import asdict, dataclass
-from typing import Literal, Optional
+from typing import Optional
 
 import gymnasium as gym
 import numpy as np
@@ -92,8 +92,8 @@ class Args:
     """std of the target policy smoothing noise"""
     noise_clip: float = 0.5
     """the target policy smoothing noise is clipped to [-noise_clip, noise_clip]"""
-    risk: Literal["neutral", "cvar", "wang", "cpw", "power"] = "neutral"
-    """distortion of the fractions in the actor's objective, Q_beta (neutral: the mean, Q itself)"""
+    risk: str = "neutral"
+    """neutral, cvar, wang, cpw or power: the distortion of fractions in the actor's objective Q_beta (neutral: Q)"""
     risk_param: Optional[float] = None
     """eta of --risk (default: the IQN paper's cvar 0.25, wang -0.75, cpw 0.71, power -2.0)"""
     eval_freq: int = 5000
@@ -620,6 +620,8 @@ def check_args(args: Args):
     for name in ["exploration_noise", "policy_noise", "noise_clip"]:
         if getattr(args, name) < 0:
             raise UserError(f"--{name.replace('_', '-')} must not be negative, got {getattr(args, name)}")
+    if args.risk not in ("neutral", *RISK_PARAMS):  # checked here, not by tyro: one line, not a box
+        raise UserError(f"unknown --risk {args.risk!r}: choose neutral, cvar, wang, cpw or power")
     if args.risk == "neutral" and args.risk_param is not None:
         raise UserError("--risk-param needs a distortion: --risk cvar, wang, cpw or power")
     eta = risk_parameter(args)

@@ -33,6 +33,9 @@ finished run; only finished runs are used) and writes into FIGDIR (default DIR/p
     evaluation of any run in it; an algorithm and N enter with the seeds it has in every environment;
 - missing.txt, when the sweep is incomplete: the runs asked for (DIR/sweep.json, else every
   combination of the environments, algorithms, N and seeds found) that have not finished.
+Runs whose config.json differs in what they optimise (--risk not neutral) are never drawn or
+aggregated with the others: each such setting counts as an environment of its own, named
+<env>__risk-<distortion><eta> (e.g. RiskyChoice-v0__risk-cvar0.25) in every figure and table.
 Figures and tables cover what exists, and say what is missing.
 """
 
@@ -72,6 +75,7 @@ class RunResult:
     steps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     returns: np.ndarray = field(default_factory=lambda: np.zeros(0))
     summary: dict = None
+    setting: str = ""  # setting_label of its config: "" for the default objective
 
     @property
     def finished(self) -> bool:
@@ -79,7 +83,24 @@ class RunResult:
 
     @property
     def name(self) -> str:
-        return f"{self.env}__{self.algo}__N{self.n_quantiles}__s{self.seed}"
+        """The sweep's folder name of the run (bench/sweep.py's Run.name)."""
+        env = self.env.replace(":", "_").replace("/", "_")
+        return f"{env}__{self.algo}__N{self.n_quantiles}__s{self.seed}"
+
+    @property
+    def task(self) -> str:
+        """What the figures and tables call its environment: the env, and its setting when not the
+        default, so that runs of different settings are never drawn or aggregated together."""
+        return f"{self.env}__{self.setting}" if self.setting else self.env
+
+
+def setting_label(config: dict) -> str:
+    """The flags of a run's config.json that change what it optimises (--risk), as a name part:
+    "" when all are at their defaults, else e.g. "risk-cvar0.25"."""
+    parts = []
+    if config.get("risk", "neutral") != "neutral":
+        parts.append(f"risk-{config['risk']}{config.get('risk_param'):g}")
+    return "__".join(parts)
 
 
 def seeds_label(n: int) -> str:
@@ -106,11 +127,12 @@ def load_runs(sweep_dir: Path) -> list:
             with open(config_path) as f:
                 config = json.load(f)
             key = (config["env"], config["algo"], int(config["n_quantiles"]), int(config["seed"]))
+            setting = setting_label(config)
         elif match:
-            key = (match["env"], match["algo"], int(match["n"]), int(match["seed"]))
+            key, setting = (match["env"], match["algo"], int(match["n"]), int(match["seed"])), ""
         else:
             continue  # not a run folder (plots/, slurm/, ...)
-        run = RunResult(*key, path=path)
+        run = RunResult(*key, path=path, setting=setting)
         if (path / "eval.csv").exists():
             run.steps, run.returns = read_eval_csv(path / "eval.csv")
         if (path / "summary.json").exists() and len(run.steps):
@@ -599,8 +621,8 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
 
     groups = defaultdict(list)
-    for run in sorted(finished, key=lambda r: (r.env, algo_order(r.algo), r.n_quantiles, r.seed)):
-        groups[run.env, run.algo, run.n_quantiles].append(run)
+    for run in sorted(finished, key=lambda r: (r.task, algo_order(r.algo), r.n_quantiles, r.seed)):
+        groups[run.task, run.algo, run.n_quantiles].append(run)  # a setting (--risk) is an environment of its own
     groups = dict(groups)
 
     figures = make_figures(groups, out)

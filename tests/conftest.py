@@ -18,6 +18,8 @@ import pytest
 REPO_ROOT = Path(__file__).resolve().parent.parent
 if str(REPO_ROOT) not in sys.path:  # `tests.nan_env` must be importable however pytest is started
     sys.path.insert(0, str(REPO_ROOT))
+if str(REPO_ROOT / "algos") not in sys.path:  # and `tasks.risky`, as for a script, whose folder is on sys.path
+    sys.path.insert(1, str(REPO_ROOT / "algos"))
 
 ALGOS = ["td3_qr", "sac_qr", "td3_iqn", "sac_iqn", "td3_fqf", "sac_fqf"]
 TD3_ALGOS = [name for name in ALGOS if name.startswith("td3_")]

@@ -506,3 +506,27 @@ def test_seed_counts_read_as_english(plot_module):
     """Figures say '1 seed', not '1 seeds'."""
     assert plot_module.seeds_label(1) == "1 seed"
     assert plot_module.seeds_label(3) == "3 seeds"
+
+
+def write_fake_run(folder: Path, config: dict, returns):
+    """A finished run folder as the scripts write it: config.json, eval.csv, summary.json."""
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps(config))
+    rows = ["step,mean_return,std_return,wall_time"] + [f"{(i + 1) * 100},{r},0.0,{i}" for i, r in enumerate(returns)]
+    (folder / "eval.csv").write_text("\n".join(rows) + "\n")
+    (folder / "summary.json").write_text(json.dumps({"wall_time": 10.0, "steps": 100 * len(returns)}))
+
+
+def test_plot_keeps_risk_settings_apart(plot_module, tmp_path):
+    # the same env, algorithm, N and seed, neutral and CVaR: two groups, never one
+    base = {"env": "tasks.risky:RiskyChoice-v0", "algo": "sac_qr", "n_quantiles": 7, "seed": 1}
+    write_fake_run(tmp_path / "a", {**base, "risk": "neutral", "risk_param": None}, [1.0, 1.5])
+    write_fake_run(tmp_path / "b", {**base, "risk": "cvar", "risk_param": 0.25}, [1.0, 1.0])
+    write_fake_run(tmp_path / "c", {**base, "seed": 2}, [1.0, 1.4])  # a config from before --risk: neutral
+    runs = plot_module.load_runs(tmp_path)
+    assert sorted(run.task for run in runs) == ["tasks.risky:RiskyChoice-v0"] * 2 + ["tasks.risky:RiskyChoice-v0__risk-cvar0.25"]
+    assert plot_module.main([str(tmp_path), "--bootstrap-reps", "50"]) == 0
+    summary = (tmp_path / "plots" / "summary.md").read_text()
+    assert "## tasks.risky:RiskyChoice-v0__risk-cvar0.25" in summary and "## tasks.risky:RiskyChoice-v0\n" in summary
+    rows = list(csv.DictReader(open(tmp_path / "plots" / "summary.csv")))
+    assert len(rows) == 2, rows
