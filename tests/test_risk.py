@@ -191,11 +191,12 @@ def test_bad_risk_flags(algo, case, tiny_args):
     assert named in str(error.value), str(error.value)
 
 
-def test_bad_risk_is_one_line(algo, tiny_args, run_script_argv, assert_error_exit, tmp_path):
-    from tests.conftest import cli_flags
+def test_bad_risk_is_one_line(run_script_argv, assert_error_exit, tmp_path):
+    # one script: check_args's messages are tested above for all six, main()'s one line by test_errors.py
+    from tests.conftest import cli_flags, tiny_for
 
-    base = cli_flags(**dict(tiny_args, env="Pendulum-v1", total_timesteps=60, eval_freq=60, output_dir=str(tmp_path)))
-    line = assert_error_exit(run_script_argv(algo, *base, "--risk", "optimistic"), code=2)
+    base = cli_flags(**dict(tiny_for("sac_qr"), env="Pendulum-v1", total_timesteps=60, eval_freq=60, output_dir=str(tmp_path)))
+    line = assert_error_exit(run_script_argv("sac_qr", *base, "--risk", "optimistic"), code=2)
     assert "--risk 'optimistic'" in line and "cvar" in line, line
     assert not any(tmp_path.iterdir()), "a rejected run must not leave a run folder"
 
