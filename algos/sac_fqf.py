@@ -383,9 +383,16 @@ def distortion_inverse(u: torch.Tensor, risk: str, eta: float) -> torch.Tensor:
         return torch.special.ndtr(torch.special.ndtri(u) - eta)
     if risk == "power":
         return u.pow(1 + eta) if eta >= 0 else 1 - (1 - u).pow(1 - eta)
+    return cpw_inverse(u, eta)
+
+
+# compiled, the 48 halvings unroll into a graph that takes minutes to compile: eager (a graph break)
+@torch.compiler.disable
+def cpw_inverse(u: torch.Tensor, eta: float) -> torch.Tensor:
+    """G(u) for cpw: the t in [0, 1] with beta(t) = u, by bisection (beta is increasing), in float64."""
     target = u.double()
     lo, hi = torch.zeros_like(target), torch.ones_like(target)
-    for _ in range(48):  # beta is increasing: keep the half whose ends straddle u
+    for _ in range(48):  # keep the half whose ends straddle u
         mid = (lo + hi) / 2
         below = distortion(mid, "cpw", eta) < target
         lo, hi = torch.where(below, mid, lo), torch.where(below, hi, mid)
