@@ -8,7 +8,8 @@ the `Actor` class of the script that trained it (model.pt names it: "algo"), imp
 algos/<algo>.py, so no network is copied here; the environment is that script's `make_env`, the
 actions its `actor.act` and `to_env_action`, the episodes those of its `evaluate` (deterministic,
 until terminated or truncated). The environment id is config.json's when the folder has one, else
-model.pt's.
+model.pt's; a run of a stochastic task (--reward-noise, --action-noise, --sticky-actions, --obs-noise)
+is evaluated on the same noisy task, its noise seeded as the run's evaluations were.
 
 Seeds: the script's train() resets its evaluation environment once, with seed + 10000, before
 training, and then evaluates with unseeded resets. This script does the same with --seed S (reset
@@ -130,10 +131,12 @@ def load_script(algo):
     return module
 
 
-def make_env(script, env_id: str, video_dir):
-    """The script's make_env; with a video folder it renders rgb_array frames."""
+def make_env(script, env_id: str, video_dir, config=None):
+    """The script's make_env, with the run's stochastic-task flags (config.json's --reward-noise, ...);
+    with a video folder it renders rgb_array frames."""
+    noise = {name: (config or {}).get(name, 0.0) for name in getattr(script, "NOISE_FLAGS", ())}
     try:
-        return script.make_env(env_id, render_mode=None if video_dir is None else "rgb_array")
+        return script.make_env(env_id, render_mode=None if video_dir is None else "rgb_array", **noise)
     except script.UserError as e:
         raise UserError(str(e)) from None
 
@@ -192,7 +195,7 @@ def main(argv=None) -> int:
         actor.to(device).eval()
 
         video_dir = Path(args.video) if args.video else None
-        env = make_env(script, env_id, video_dir)
+        env = make_env(script, env_id, video_dir, config)
         if env.observation_space.shape != (model["obs_dim"],) or env.action_space.shape != (model["act_dim"],):
             env.close()
             raise UserError(f"{env_id} has observations {env.observation_space.shape} and actions "

@@ -23,6 +23,9 @@ Choices the paper leaves open, and ours (one line of why each):
 - Default N = 25: between the paper's 7 and 51; its main result is that N barely matters.
 - Evaluation every 5000 steps by default (the paper: every 1000; benchmark.sh passes 1000): five
   deterministic episodes on Hopper cost about half as much time as 1000 training steps.
+- Stochastic tasks (--reward-noise, --action-noise, --sticky-actions, --obs-noise; all off by
+  default): wrappers on the training and the evaluation environment alike, each with its own random
+  stream seeded at every seeded reset (from --seed, as the environments), so a run is reproducible.
 - Risk (--risk, default neutral: the method as published): only the actor's objective takes the
   distorted value Q_beta (Dabney et al. 2018's distortions of the fractions); the critics' loss and
   the twin-critic choice of the target keep the mean Q, so the critics still learn the return
@@ -87,6 +90,14 @@ class Args:
     """entropy coefficient (its start value when autotuned)"""
     autotune: bool = True
     """tune alpha automatically towards the target entropy -dim(A)"""
+    reward_noise: float = 0.0
+    """a stochastic task: the reward plus N(0, SIGMA^2), in training and evaluation (0: off)"""
+    action_noise: float = 0.0
+    """a stochastic task: N(0, SIGMA^2) on the executed action, in the normalised box [-1, 1], clipped (0: off)"""
+    sticky_actions: float = 0.0
+    """a stochastic task: with probability P the previous action is executed again (Machado et al. 2018; 0: off)"""
+    obs_noise: float = 0.0
+    """a stochastic task: N(0, SIGMA^2) on every observation the agent sees (0: off)"""
     risk: str = "neutral"
     """neutral, cvar, wang, cpw or power: the distortion of fractions in the actor's objective Q_beta (neutral: Q)"""
     risk_param: Optional[float] = None
@@ -398,9 +409,103 @@ class Actor(nn.Module):
 # ---------------------------------------------------------------------------------------------
 
 
-def make_env(env_id: str, render_mode: Optional[str] = None) -> gym.Env:
+NOISE_FLAGS = ("reward_noise", "action_noise", "sticky_actions", "obs_noise")  # make_env's stochastic-task flags
+
+
+class SeededNoise(gym.Wrapper):
+    """A wrapper with its own random stream, reseeded from the seed of every seeded reset (the stream
+    number keeps the four wrappers' draws apart): the same seed gives the same noise."""
+
+    STREAM = 0
+
+    def __init__(self, env, scale: float):
+        super().__init__(env)
+        self.scale = scale
+        self.rng = np.random.default_rng([0, self.STREAM])
+
+    def reset(self, *, seed=None, options=None):
+        if seed is not None:
+            self.rng = np.random.default_rng([seed, self.STREAM])
+        return self.env.reset(seed=seed, options=options)
+
+
+class RewardNoise(SeededNoise):
+    """--reward-noise SIGMA: r + N(0, SIGMA^2); transitions unchanged, the return's variance grows."""
+
+    STREAM = 1
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, float(reward) + self.scale * self.rng.standard_normal(), terminated, truncated, info
+
+
+class ActionNoise(SeededNoise):
+    """--action-noise SIGMA: the executed action is a + N(0, SIGMA^2) in the normalised box [-1, 1],
+    clipped to it, then mapped to the environment's box."""
+
+    STREAM = 2
+
+    def step(self, action):
+        low, high = self.env.action_space.low, self.env.action_space.high
+        unit = 2 * (np.asarray(action, dtype=np.float64) - low) / (high - low) - 1
+        unit = np.clip(unit + self.scale * self.rng.standard_normal(unit.shape), -1.0, 1.0)
+        return self.env.step((low + (unit + 1) / 2 * (high - low)).astype(self.env.action_space.dtype))
+
+
+class StickyActions(SeededNoise):
+    """--sticky-actions P: with probability P the previous step's action is executed again instead of a
+    (never at an episode's first step), as Machado et al. 2018's sticky actions for the ALE."""
+
+    STREAM = 3
+
+    def reset(self, *, seed=None, options=None):
+        self.previous = None
+        return super().reset(seed=seed, options=options)
+
+    def step(self, action):
+        if self.previous is not None and self.rng.random() < self.scale:
+            action = self.previous
+        self.previous = np.array(action, copy=True)
+        return self.env.step(action)
+
+
+class ObservationNoise(SeededNoise):
+    """--obs-noise SIGMA: the agent sees s + N(0, SIGMA^2) (after reset and every step); the task's
+    state is unchanged."""
+
+    STREAM = 4
+
+    def noisy(self, obs):
+        return (obs + self.scale * self.rng.standard_normal(obs.shape)).astype(obs.dtype)
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = super().reset(seed=seed, options=options)
+        return self.noisy(obs), info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return self.noisy(obs), reward, terminated, truncated, info
+
+
+def make_stochastic(env: gym.Env, reward_noise=0.0, action_noise=0.0, sticky_actions=0.0, obs_noise=0.0) -> gym.Env:
+    """The task with the noises that are not 0: sticky actions decide which action is executed,
+    action noise then perturbs it (StickyActions outside ActionNoise); reward and observation noise
+    act on what comes back."""
+    if action_noise > 0:
+        env = ActionNoise(env, action_noise)
+    if sticky_actions > 0:
+        env = StickyActions(env, sticky_actions)
+    if reward_noise > 0:
+        env = RewardNoise(env, reward_noise)
+    if obs_noise > 0:
+        env = ObservationNoise(env, obs_noise)
+    return env
+
+
+def make_env(env_id: str, render_mode: Optional[str] = None, **noise) -> gym.Env:
     """gym.make with the Bullet ids registered; a user mistake becomes a UserError. render_mode goes
-    to gym.make (algos/evaluate.py --video records with "rgb_array")."""
+    to gym.make (algos/evaluate.py --video records with "rgb_array"); noise, the NOISE_FLAGS' values,
+    makes the task stochastic (make_stochastic)."""
     try:
         import pybullet_envs_gymnasium  # noqa: F401  (registers HopperBulletEnv-v0 and friends)
     except ImportError:  # only the Bullet tasks need it (a GPU image may lack pybullet)
@@ -423,7 +528,7 @@ def make_env(env_id: str, render_mode: Optional[str] = None) -> gym.Env:
     if not isinstance(env.observation_space, gym.spaces.Box) or len(env.observation_space.shape) != 1:
         env.close()
         raise UserError(f"environment {env_id!r} needs a flat Box observation space, got {env.observation_space}")
-    return gym.wrappers.RecordEpisodeStatistics(env)
+    return gym.wrappers.RecordEpisodeStatistics(make_stochastic(env, **noise))
 
 
 class ReplayBuffer:
@@ -631,6 +736,12 @@ def check_args(args: Args):
             raise UserError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if args.alpha < 0:
         raise UserError(f"--alpha must not be negative, got {args.alpha}")
+    for name in NOISE_FLAGS:
+        value = getattr(args, name)
+        if not (math.isfinite(value) and value >= 0):
+            raise UserError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {value}")
+    if args.sticky_actions >= 1:
+        raise UserError(f"--sticky-actions is a probability in [0, 1), got {args.sticky_actions}")
     if args.risk not in ("neutral", *RISK_PARAMS):  # checked here, not by tyro: one line, not a box
         raise UserError(f"unknown --risk {args.risk!r}: choose neutral, cvar, wang, cpw or power")
     if args.risk == "neutral" and args.risk_param is not None:
@@ -652,8 +763,12 @@ def check_args(args: Args):
 
 
 def open_run_dir(args: Args, algo: str) -> str:
-    risk_suffix = "" if args.risk == "neutral" else f"__{args.risk}{risk_parameter(args):g}"
-    name = args.run_name or f"{args.env.replace(':', '_').replace('/', '_')}__{algo}__N{args.n_quantiles}__s{args.seed}{risk_suffix}__{int(time.time())}"
+    # the stochastic task and the risk setting, when not the defaults: __rnoise1__sticky0.25__cvar0.25
+    short = {"reward_noise": "rnoise", "action_noise": "anoise", "sticky_actions": "sticky", "obs_noise": "onoise"}
+    parts = [f"{short[name]}{getattr(args, name):g}" for name in NOISE_FLAGS if getattr(args, name)]
+    parts += [] if args.risk == "neutral" else [f"{args.risk}{risk_parameter(args):g}"]
+    setting = "".join(f"__{part}" for part in parts)
+    name = args.run_name or f"{args.env.replace(':', '_').replace('/', '_')}__{algo}__N{args.n_quantiles}__s{args.seed}{setting}__{int(time.time())}"
     run_dir = os.path.join(args.output_dir, name)
     try:
         os.makedirs(run_dir, exist_ok=True)
@@ -677,9 +792,10 @@ def train(args: Args) -> dict:
     check_args(args)
     run_dir = open_run_dir(args, algo)  # first: a Bullet env prints a banner on stderr, before any later error
     try:
-        env = make_env(args.env)
+        noise = {name: getattr(args, name) for name in NOISE_FLAGS}
+        env = make_env(args.env, **noise)
         # --capture-video: the evaluation environment also renders frames; its episodes are the same
-        eval_env = make_env(args.env, render_mode="rgb_array" if args.capture_video else None)
+        eval_env = make_env(args.env, render_mode="rgb_array" if args.capture_video else None, **noise)
         if args.capture_video:
             check_renders(eval_env, args.env)
     except UserError:

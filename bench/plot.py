@@ -33,9 +33,10 @@ finished run; only finished runs are used) and writes into FIGDIR (default DIR/p
     evaluation of any run in it; an algorithm and N enter with the seeds it has in every environment;
 - missing.txt, when the sweep is incomplete: the runs asked for (DIR/sweep.json, else every
   combination of the environments, algorithms, N and seeds found) that have not finished.
-Runs whose config.json differs in what they optimise (--risk not neutral) are never drawn or
-aggregated with the others: each such setting counts as an environment of its own, named
-<env>__risk-<distortion><eta> (e.g. RiskyChoice-v0__risk-cvar0.25) in every figure and table.
+Runs whose config.json differs in their task (--reward-noise, --action-noise, --sticky-actions,
+--obs-noise) or in what they optimise (--risk not neutral) are never drawn or aggregated with the
+others: each such setting counts as an environment of its own, named <env>__<setting> (e.g.
+Pendulum-v1__rnoise1, RiskyChoice-v0__risk-cvar0.25) in every figure and table.
 Figures and tables cover what exists, and say what is missing.
 """
 
@@ -94,10 +95,14 @@ class RunResult:
         return f"{self.env}__{self.setting}" if self.setting else self.env
 
 
+NOISE_NAMES = {"reward_noise": "rnoise", "action_noise": "anoise", "sticky_actions": "sticky", "obs_noise": "onoise"}
+
+
 def setting_label(config: dict) -> str:
-    """The flags of a run's config.json that change what it optimises (--risk), as a name part:
-    "" when all are at their defaults, else e.g. "risk-cvar0.25"."""
-    parts = []
+    """The flags of a run's config.json that change its task (the stochastic-task flags) or what it
+    optimises (--risk), as a name part: "" when all are at their defaults, else e.g.
+    "rnoise1__sticky0.25__risk-cvar0.25"."""
+    parts = [f"{short}{config[name]:g}" for name, short in NOISE_NAMES.items() if config.get(name)]
     if config.get("risk", "neutral") != "neutral":
         parts.append(f"risk-{config['risk']}{config.get('risk_param'):g}")
     return "__".join(parts)

@@ -517,16 +517,18 @@ def write_fake_run(folder: Path, config: dict, returns):
     (folder / "summary.json").write_text(json.dumps({"wall_time": 10.0, "steps": 100 * len(returns)}))
 
 
-def test_plot_keeps_risk_settings_apart(plot_module, tmp_path):
+def test_plot_keeps_risk_and_noise_settings_apart(plot_module, tmp_path):
     # the same env, algorithm, N and seed, neutral and CVaR: two groups, never one
     base = {"env": "tasks.risky:RiskyChoice-v0", "algo": "sac_qr", "n_quantiles": 7, "seed": 1}
     write_fake_run(tmp_path / "a", {**base, "risk": "neutral", "risk_param": None}, [1.0, 1.5])
     write_fake_run(tmp_path / "b", {**base, "risk": "cvar", "risk_param": 0.25}, [1.0, 1.0])
     write_fake_run(tmp_path / "c", {**base, "seed": 2}, [1.0, 1.4])  # a config from before --risk: neutral
+    write_fake_run(tmp_path / "d", {**base, "reward_noise": 1.0, "sticky_actions": 0.25, "obs_noise": 0.0}, [1.0, 1.2])
     runs = plot_module.load_runs(tmp_path)
-    assert sorted(run.task for run in runs) == ["tasks.risky:RiskyChoice-v0"] * 2 + ["tasks.risky:RiskyChoice-v0__risk-cvar0.25"]
+    assert sorted(run.task for run in runs) == ["tasks.risky:RiskyChoice-v0"] * 2 + [
+        "tasks.risky:RiskyChoice-v0__risk-cvar0.25", "tasks.risky:RiskyChoice-v0__rnoise1__sticky0.25"]
     assert plot_module.main([str(tmp_path), "--bootstrap-reps", "50"]) == 0
     summary = (tmp_path / "plots" / "summary.md").read_text()
     assert "## tasks.risky:RiskyChoice-v0__risk-cvar0.25" in summary and "## tasks.risky:RiskyChoice-v0\n" in summary
     rows = list(csv.DictReader(open(tmp_path / "plots" / "summary.csv")))
-    assert len(rows) == 2, rows
+    assert len(rows) == 3, rows
