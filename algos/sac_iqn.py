@@ -26,6 +26,11 @@ Choices the paper leaves open, and ours (one line of why each):
   (td3) and 1.23x (sac) QR's time per step, where P = 256 (variance 1.1x) costs td3 1.58x.
   `per-row` (IQN exactly: B x N embeddings, 5.8x sac_qr's time at N = 51) and `shared` (one set
   for the whole batch, this project's first version) stay for comparison.
+- Forced fractions (--tau-sampling, default uniform): only the fractions the critic is trained at;
+  the target's stay U(0, 1), so that the target keeps describing the whole return distribution and
+  only the fit is forced (--tau-sampling-target forces them too), and the actor's stay U(0, 1), so
+  that its objective stays Q (a distorted objective is --risk's). Away from uniform, the pool of
+  --fraction-sampling pool is P iid draws from the distribution (not stratified).
 - Both critics see the same fractions in each row: their atoms are compared like for like.
 - Sampled fractions are clamped into [eps, 1 - eps] (eps = 2^-23): torch.rand can return exactly 0.
 - Merge: the features psi(s, a) (the second hidden layer's output, width E) times the fraction
@@ -97,6 +102,11 @@ class Args:
     (each row N of its own, IQN exactly, costly), shared (one set for the whole batch)"""
     fraction_pool: int = 128
     """size P of the stratified pool of --fraction-sampling pool"""
+    tau_sampling: str = "uniform"
+    """distribution of the critic's training fractions: uniform, beta:A,B (Beta(A, B)) or clustered:K
+    (K fixed random points plus a small jitter): forced fractions, the paper's open question"""
+    tau_sampling_target: str = "uniform"
+    """distribution of the target's fractions, as --tau-sampling (uniform keeps the whole target distribution)"""
     seed: int = 1
     """seed of the run (python, numpy, torch, environment)"""
     total_timesteps: int = 1_000_000
@@ -203,7 +213,7 @@ def stratified_pool(pool_size: int, device=None) -> torch.Tensor:
     return (torch.arange(pool_size, device=device) + sample_fractions(pool_size, device)) / pool_size
 
 
-def draw_fractions(scheme: str, rows: int, n: int, pool_size: int, device=None):
+def draw_fractions(scheme: str, rows: int, n: int, pool_size: int, device=None, sampler=None):
     """The fractions of one critic pass over a batch of `rows`, as (taus, index) for the critic:
 
         pool     taus = stratified_pool(P) (P,), index (rows, n) iid uniform over 0..P-1:
@@ -211,14 +221,67 @@ def draw_fractions(scheme: str, rows: int, n: int, pool_size: int, device=None):
         per-row  taus (rows, n) iid U(0, 1), index None: IQN exactly (rows x n embeddings)
         shared   taus (n,) iid U(0, 1), index None: one set for every row
 
-    Every critic of the pass uses the same fractions (the critics are compared like for like).
+    With a sampler (--tau-sampling other than uniform) its draws replace the U(0, 1) ones: the pool
+    is then P iid draws. Every critic of the pass uses the same fractions (compared like for like).
     """
     if scheme == "pool":
-        taus = stratified_pool(pool_size, device)
+        taus = stratified_pool(pool_size, device) if sampler is None else sampler((pool_size,))
         return taus, torch.randint(pool_size, (rows, n), device=device)
+    shape = (n,) if scheme == "shared" else (rows, n)
+    if sampler is not None:
+        return sampler(shape), None
     if scheme == "per-row":
         return sample_fractions(n, device, rows), None
     return sample_fractions(n, device), None
+
+
+CLUSTER_JITTER = 0.01  # half-width of the uniform jitter around each centre of --tau-sampling clustered:K
+
+
+def parse_tau_sampling(text: str, flag: str = "--tau-sampling"):
+    """'uniform' -> ("uniform", ()), 'beta:A,B' -> ("beta", (A, B)), 'clustered:K' -> ("clustered", (K,));
+    anything else (or A, B not positive, K below 1) is a UserError naming `flag`."""
+    kind, _, rest = text.partition(":")
+    try:
+        if kind == "uniform" and not rest:
+            return "uniform", ()
+        if kind == "beta":
+            a, b = (float(x) for x in rest.split(","))
+            if a > 0 and b > 0 and math.isfinite(a) and math.isfinite(b):
+                return "beta", (a, b)
+            raise UserError(f"{flag} beta:A,B needs A > 0 and B > 0, got {text!r}")
+        if kind == "clustered" and int(rest) >= 1:
+            return "clustered", (int(rest),)
+    except ValueError:
+        pass
+    raise UserError(f"unknown {flag} {text!r}: uniform, beta:A,B (e.g. beta:0.3,0.3) or clustered:K (e.g. clustered:3)")
+
+
+def fraction_sampler(text: str, seed: int, device=None):
+    """The distribution of fractions `text` names (parse_tau_sampling), as a function shape -> fractions
+    strictly inside (0, 1); None for uniform (draw_fractions' own draws, stratified pool included):
+
+        beta:A,B     tau ~ Beta(A, B)
+        clustered:K  tau = c_k + U(-0.01, 0.01), k uniform over 0..K-1, the centres c_k ~ U(0.01, 0.99)
+                     drawn once from `seed` (the same on a resumed run)
+    """
+    kind, params = parse_tau_sampling(text)
+    eps = torch.finfo(torch.float32).eps
+    if kind == "uniform":
+        return None
+    if kind == "beta":
+        beta = torch.distributions.Beta(torch.tensor(params[0], device=device), torch.tensor(params[1], device=device))
+        return lambda shape: beta.sample(shape).clamp_(eps, 1 - eps)
+    generator = torch.Generator().manual_seed(seed)
+    low, high = CLUSTER_JITTER, 1 - CLUSTER_JITTER
+    centres = (low + (high - low) * torch.rand(params[0], generator=generator)).to(device)
+
+    def clustered(shape):
+        k = torch.randint(len(centres), shape, device=device)
+        jitter = (2 * torch.rand(shape, device=device) - 1) * CLUSTER_JITTER
+        return (centres[k] + jitter).clamp_(eps, 1 - eps)
+
+    return clustered
 
 
 def row_fractions(taus: torch.Tensor, index: Optional[torch.Tensor]) -> torch.Tensor:
@@ -806,6 +869,8 @@ def check_args(args: Args):
             raise UserError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
     if args.alpha < 0:
         raise UserError(f"--alpha must not be negative, got {args.alpha}")
+    parse_tau_sampling(args.tau_sampling)
+    parse_tau_sampling(args.tau_sampling_target, "--tau-sampling-target")
     if args.fraction_pool < 1:
         raise UserError(f"--fraction-pool must be at least 1, got {args.fraction_pool}")
     for name in NOISE_FLAGS:
@@ -838,6 +903,8 @@ def open_run_dir(args: Args, algo: str) -> str:
     # the stochastic task and the risk setting, when not the defaults: __rnoise1__sticky0.25__cvar0.25
     short = {"reward_noise": "rnoise", "action_noise": "anoise", "sticky_actions": "sticky", "obs_noise": "onoise"}
     parts = [f"{short[name]}{getattr(args, name):g}" for name in NOISE_FLAGS if getattr(args, name)]
+    parts += [f"{flag}-{value.replace(':', '')}" for flag, value in [("tau", args.tau_sampling), ("tautarget", args.tau_sampling_target)]
+              if value != "uniform"]
     parts += [] if args.risk == "neutral" else [f"{args.risk}{risk_parameter(args):g}"]
     setting = "".join(f"__{part}" for part in parts)
     name = args.run_name or f"{args.env.replace(':', '_').replace('/', '_')}__{algo}__N{args.n_quantiles}__s{args.seed}{setting}__{int(time.time())}"
@@ -899,8 +966,12 @@ def train(args: Args) -> dict:
     n_target_quantiles = args.n_target_quantiles or args.n_quantiles  # N'
     n_policy_quantiles = args.n_policy_quantiles or args.n_quantiles  # K
 
-    def fractions(n):  # (taus, index) of a fresh draw for one critic pass over a batch (--fraction-sampling)
-        return draw_fractions(args.fraction_sampling, args.batch_size, n, args.fraction_pool, device)
+    # --tau-sampling's distributions of the training and the target fractions (None: uniform)
+    train_sampler = fraction_sampler(args.tau_sampling, args.seed, device)
+    target_sampler = fraction_sampler(args.tau_sampling_target, args.seed + 1, device)
+
+    def fractions(n, sampler=None):  # (taus, index) of a fresh draw for one critic pass over a batch (--fraction-sampling)
+        return draw_fractions(args.fraction_sampling, args.batch_size, n, args.fraction_pool, device, sampler)
 
     def policy_fractions(n):  # the actor's: beta(tau) of a fresh draw (--risk; neutral: tau itself)
         taus, index = fractions(n)
@@ -964,10 +1035,10 @@ def train(args: Args) -> dict:
         with torch.no_grad():
             next_actions, next_log_prob = actor(next_obs)
             # N' fresh fractions per row, independent of the prediction's; the same for both critics
-            next_quantiles = critic_target(next_obs, next_actions, *fractions(n_target_quantiles))  # (C, B, N')
+            next_quantiles = critic_target(next_obs, next_actions, *fractions(n_target_quantiles, target_sampler))  # (C, B, N')
             next_atoms = lower_critic_atoms(next_quantiles, next_quantiles.mean(-1))
             target = bellman_target(rewards, terminated, next_atoms, next_log_prob, alpha, args.gamma)
-        taus, index = fractions(args.n_quantiles)
+        taus, index = fractions(args.n_quantiles, train_sampler)
         quantiles = critic(obs, actions, taus, index)  # (C, B, N)
         # the sum over critics of each critic's loss: the function averages over its leading dims
         critic_loss = quantile_huber_loss(quantiles, target, row_fractions(taus, index), args.kappa, huber_terms) * args.n_critics

@@ -34,8 +34,8 @@ finished run; only finished runs are used) and writes into FIGDIR (default DIR/p
 - missing.txt, when the sweep is incomplete: the runs asked for (DIR/sweep.json, else every
   combination of the environments, algorithms, N and seeds found) that have not finished.
 Runs whose config.json differs in their task (--reward-noise, --action-noise, --sticky-actions,
---obs-noise) or in what they optimise (--risk not neutral) are never drawn or aggregated with the
-others: each such setting counts as an environment of its own, named <env>__<setting> (e.g.
+--obs-noise), in IQN's forced fractions (--tau-sampling, --tau-sampling-target not uniform) or in
+what they optimise (--risk not neutral) are never drawn or aggregated with the others: each such setting counts as an environment of its own, named <env>__<setting> (e.g.
 Pendulum-v1__rnoise1, RiskyChoice-v0__risk-cvar0.25) in every figure and table.
 Figures and tables cover what exists, and say what is missing.
 """
@@ -103,6 +103,8 @@ def setting_label(config: dict) -> str:
     optimises (--risk), as a name part: "" when all are at their defaults, else e.g.
     "rnoise1__sticky0.25__risk-cvar0.25"."""
     parts = [f"{short}{config[name]:g}" for name, short in NOISE_NAMES.items() if config.get(name)]
+    parts += [f"{short}-{config[name].replace(':', '')}" for name, short in [("tau_sampling", "tau"), ("tau_sampling_target", "tautarget")]
+              if config.get(name, "uniform") != "uniform"]
     if config.get("risk", "neutral") != "neutral":
         parts.append(f"risk-{config['risk']}{config.get('risk_param'):g}")
     return "__".join(parts)
