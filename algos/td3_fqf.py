@@ -60,6 +60,14 @@ Choices the paper leaves open, and ours (one line of why each):
   distribution of the policy, now a risk-sensitive one; evaluation runs the actor, so it follows.
 - Q_beta for FQF: exact for the staircase at the proposed fractions, weights G(tau_{i+1}) - G(tau_i);
   the FPN keeps proposing the fractions that minimise W1 (what it learns is unchanged).
+- Calibration (--calibration-episodes K, at every evaluation): from one initial state s0 (its own
+  random stream: training and eval.csv are the same with and without it) and a0 = the evaluated
+  policy's action there, the critic's distribution of Z(s0, a0) (of the critic with the lower Q, the
+  one whose atoms the target uses) is compared with K discounted returns of a0 and then the policy
+  the Bellman target describes: the actor with the target-policy smoothing noise. A time-limit end
+  bootstraps in the target, so the rollouts go on past it until gamma^t < 1e-3; a termination ends
+  them. Logged: the exact 1-Wasserstein distance and predicted Q minus the mean return.
+  The critic's distribution: the staircase at its proposed fractions, atom i of probability tau_{i+1} - tau_i.
 - A time-limit end (truncated) bootstraps from the real final observation; only terminated stops it.
 """
 
@@ -149,6 +157,8 @@ class Args:
     """evaluate every this many environment steps"""
     eval_episodes: int = 5
     """deterministic episodes per evaluation"""
+    calibration_episodes: int = 10
+    """rollouts per evaluation that the critic's return distribution is compared with (0: off; see the header)"""
     output_dir: str = "runs"
     """folder that holds the run folders"""
     run_name: Optional[str] = None
@@ -756,6 +766,109 @@ def evaluate(actor, env, episodes, device):
     return float(np.mean(returns)), float(np.std(returns))
 
 
+# TRY NOT TO MODIFY (plumbing of the calibration measure; what is compared is in the header and in
+# train()'s critic_distribution and target_policy)
+CALIBRATION_DISCOUNT_FLOOR = 1e-3  # the rollouts stop when gamma^t falls below it
+CALIBRATION_MAX_STEPS = 10_000  # and after at most this many steps (gamma = 1)
+
+
+def wasserstein1(atoms_a, weights_a, atoms_b, weights_b) -> float:
+    """The 1-Wasserstein distance between two distributions on the line, sum_j w_j delta(x_j) each, exactly:
+
+        W1 = int_0^1 |F_a^-1(u) - F_b^-1(u)| du     (both quantile functions are staircases)
+
+    atoms (n,), weights (n,) >= 0 summing to 1, in any order -> a float.
+    """
+    def staircase(atoms, weights):
+        order = np.argsort(atoms, kind="stable")
+        cumulative = np.cumsum(np.asarray(weights, dtype=np.float64)[order])
+        return np.asarray(atoms, dtype=np.float64)[order], cumulative / cumulative[-1]
+
+    xa, ca = staircase(atoms_a, weights_a)
+    xb, cb = staircase(atoms_b, weights_b)
+    edges = np.union1d(ca, cb)  # every step end of either, in (0, 1]
+    lengths = np.diff(edges, prepend=0.0)
+    middles = edges - lengths / 2  # F^-1 is constant on each piece: read it in the middle
+    qa = xa[np.minimum(np.searchsorted(ca, middles), len(xa) - 1)]
+    qb = xb[np.minimum(np.searchsorted(cb, middles), len(xb) - 1)]
+    return float(np.sum(lengths * np.abs(qa - qb)))
+
+
+def calibration_horizon(gamma: float) -> int:
+    """Steps until gamma^t < CALIBRATION_DISCOUNT_FLOOR (at most CALIBRATION_MAX_STEPS)."""
+    if gamma >= 1.0:
+        return CALIBRATION_MAX_STEPS
+    if gamma <= 0.0:
+        return 1
+    return min(CALIBRATION_MAX_STEPS, math.ceil(math.log(CALIBRATION_DISCOUNT_FLOOR) / math.log(gamma)))
+
+
+def reseed_noise(env: gym.Env, seed):
+    """Give every stochastic-task wrapper of env a stream of its own from `seed` (a list of ints), so
+    that rollouts from one reset seed (one s0) draw independent noise."""
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, SeededNoise):
+            env.rng = np.random.default_rng([*seed, env.STREAM])
+        env = env.env
+
+
+def calibration_rollouts(env, first_action, policy, episodes: int, reset_seed: int, gamma: float, device):
+    """`episodes` discounted returns from the state `env.reset(seed=reset_seed)` gives: first_action
+    (normalised), then policy(obs tensor) -> (action (A,), log-prob term to subtract, already times
+    alpha: 0 for TD3), through the time limit until gamma^t is negligible or a termination."""
+    horizon = calibration_horizon(gamma)
+    returns = []
+    for k in range(episodes):
+        env.reset(seed=reset_seed)
+        reseed_noise(env, [reset_seed, k])
+        action, total, discount = first_action, 0.0, 1.0
+        for _ in range(horizon):
+            obs, reward, terminated, _, _ = env.step(to_env_action(action, env.action_space))
+            total += discount * float(reward)
+            discount *= gamma
+            if terminated:  # a time-limit end (truncated) bootstraps in the target: go on through it
+                break
+            with torch.no_grad():
+                next_action, entropy_term = policy(torch.as_tensor(obs, dtype=torch.float32, device=device))
+            action = next_action.cpu().numpy()
+            total -= discount * float(entropy_term)
+        returns.append(total)
+    return np.array(returns)
+
+
+def calibration_figure(atoms, weights, returns, step: int):
+    """The critic's quantile function (a staircase) and the rollouts' empirical one, on one axes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.4))
+    for values, probs, label in [(atoms, weights, "critic"), (returns, np.full(len(returns), 1 / len(returns)), "rollouts")]:
+        order = np.argsort(values, kind="stable")
+        ends = np.cumsum(np.asarray(probs, dtype=np.float64)[order])
+        ax.step(np.concatenate([[0.0], ends]), np.concatenate([[values[order][0]], values[order]]), where="pre", label=label)
+    ax.set_xlabel("fraction tau")
+    ax.set_ylabel("quantile of the return")
+    ax.set_title(f"Z(s0, a0) at step {step}", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def open_resumed_csv(path: str, header: list, start_step: int):
+    """A CSV log (file, writer) with its header and the rows a resumed run wrote up to its checkpoint."""
+    kept = []
+    if start_step and os.path.exists(path):
+        with open(path, newline="") as f:
+            kept = [row for row in list(csv.reader(f))[1:] if row and int(row[0]) <= start_step]
+    file = open(path, "w", newline="")
+    writer = csv.writer(file)
+    writer.writerows([header, *kept])
+    file.flush()
+    return file, writer
+
+
 def maybe_compile(fn, enabled: bool, cuda_graphs: bool = False):
     """torch.compile(fn) if enabled, with mode="reduce-overhead" (CUDA graphs: the whole function one
     launch) when cuda_graphs; should compiling fail (no C++ compiler, say), fn itself, with a warning."""
@@ -876,8 +989,8 @@ def check_args(args: Args):
     for name in positive:
         if getattr(args, name) < 1:
             raise UserError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
-    if args.learning_starts < 0 or args.threads < 0:
-        raise UserError("--learning-starts and --threads must not be negative")
+    if args.learning_starts < 0 or args.threads < 0 or args.calibration_episodes < 0:
+        raise UserError("--learning-starts, --threads and --calibration-episodes must not be negative")
     if not 0.0 <= args.gamma <= 1.0:
         raise UserError(f"--gamma must lie in [0, 1], got {args.gamma}")
     if not 0.0 < args.tau <= 1.0:
@@ -1119,6 +1232,52 @@ def train(args: Args) -> dict:
             writer.add_scalar("values/fraction_entropy", entropy.item(), step)
             writer.add_scalar("values/fraction_tv_from_uniform", spread.item(), step)
 
+    @torch.no_grad()
+    def critic_distribution(obs, action):
+        """The critic's Z(s, a) for one (s, a): the staircase at the fractions its FPN proposes (of the
+        critic with the lower Q), atom i of probability tau_{i+1} - tau_i -> (atoms, weights, Q), numpy."""
+        features = critic.state_action_features(obs.unsqueeze(0), action.unsqueeze(0))  # (C, 1, E)
+        taus, _ = fpn(features)  # (C, 1, N+1)
+        quantiles = critic(features, midpoint_fractions(taus))  # (C, 1, N)
+        q = fqf_q_value(taus, quantiles)[:, 0]  # (C,)
+        lower = q.argmin()
+        return quantiles[lower, 0].cpu().numpy(), fraction_widths(taus)[lower, 0].cpu().numpy(), float(q[lower])
+
+    def target_policy(obs):
+        """The policy the Bellman target describes: the actor plus clipped target-policy smoothing
+        noise -> (action, 0: no entropy term)."""
+        noise = (torch.randn(act_dim, device=device) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
+        return (actor(obs) + noise).clamp(-1.0, 1.0), 0.0
+
+    # TRY NOT TO MODIFY (plumbing): the calibration measure at each evaluation (see the header)
+    calibration_env = make_env(args.env, **noise) if args.calibration_episodes else None
+    calibration_rng = np.random.default_rng([args.seed, 7, start_step])  # its own stream: s0's seeds
+    calibration_file, calibration_csv = (open_resumed_csv(os.path.join(run_dir, "calibration.csv"),
+                                         ["step", "w1", "mean_error", "predicted_q", "return_mean", "return_std", "episodes"],
+                                         start_step) if args.calibration_episodes else (None, None))
+
+    def calibrate(step):
+        reset_seed = int(calibration_rng.integers(2**31 - 1))
+        obs, _ = calibration_env.reset(seed=reset_seed)
+        obs = torch.as_tensor(obs, dtype=torch.float32, device=device)
+        with torch.no_grad():
+            first_action = actor.act(obs)
+        atoms, weights, q = critic_distribution(obs, first_action)
+        # the rollouts' torch draws come from a fork of the generator: the training stream is untouched
+        with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+            torch.manual_seed(reset_seed)
+            returns = calibration_rollouts(calibration_env, first_action.cpu().numpy(), target_policy,
+                                           args.calibration_episodes, reset_seed, args.gamma, device)
+        w1 = wasserstein1(atoms, weights, returns, np.full(len(returns), 1 / len(returns)))
+        calibration_csv.writerow([step, f"{w1:.4f}", f"{q - returns.mean():.4f}", f"{q:.4f}", f"{returns.mean():.4f}",
+                                  f"{returns.std():.4f}", len(returns)])
+        calibration_file.flush()
+        writer.add_scalar("eval/calibration_w1", w1, step)
+        writer.add_scalar("eval/calibration_mean_error", q - returns.mean(), step)
+        fig = calibration_figure(atoms, weights, returns, step)
+        fig.savefig(os.path.join(run_dir, "calibration.png"), dpi=100)
+        writer.add_figure("eval/calibration", fig, step)  # closes the figure
+
     def save_model(path):
         def cpu(module):  # a model trained on a GPU loads on a machine without one
             return {k: v.detach().cpu() for k, v in module.state_dict().items()}
@@ -1172,6 +1331,8 @@ def train(args: Args) -> dict:
                 eval_file.flush()
                 writer.add_scalar("eval/mean_return", last_eval[0], step)
                 writer.add_scalar("eval/std_return", last_eval[1], step)
+                if args.calibration_episodes:
+                    calibrate(step)
                 if fractions is not None and fractions.numel():
                     writer.add_histogram("values/fractions", fractions.cpu(), step)
                 save_model(os.path.join(run_dir, "model.pt"))
@@ -1190,6 +1351,9 @@ def train(args: Args) -> dict:
         eval_file.close()
         env.close()
         eval_env.close()  # RecordVideo writes its last video here
+        if calibration_env is not None:
+            calibration_env.close()
+            calibration_file.close()
         if tracker is not None:
             if args.capture_video:
                 track_new_videos(tracker, os.path.join(run_dir, "videos"), tracked_videos)
