@@ -27,9 +27,10 @@ SAC_ALGOS = [name for name in ALGOS if name.startswith("sac_")]
 QR_ALGOS = [name for name in ALGOS if name.endswith("_qr")]  # the ones with fixed_fractions
 
 # Tiny but complete runs: every part of the loop (random steps, updates, logging, evaluation,
-# saving) runs in a few seconds on one core.
+# saving) runs in a few seconds on one core. The calibration rollouts (10 per evaluation, up to 688
+# steps each) would take longer than such a run: off here, tests/test_calibration.py runs them.
 TINY = dict(hidden_dim=32, batch_size=32, learning_starts=50, eval_episodes=1, n_quantiles=5,
-            threads=1, progress=False, seed=3, compile=False)
+            threads=1, progress=False, seed=3, compile=False, calibration_episodes=0)
 
 # End-to-end runs, one per (script, env), shared by all tests of tests/test_end_to_end.py.
 # Pendulum runs 1000 steps: five time-limit episode ends (every 200 steps); total_timesteps is not
