@@ -31,6 +31,10 @@ finished run; only finished runs are used) and writes into FIGDIR (default DIR/p
   - across environments (files named all_envs__*): each score min-max normalised per environment,
     0 the mean first evaluation of all the environment's runs (the untrained actor), 1 the best
     evaluation of any run in it; an algorithm and N enter with the seeds it has in every environment;
+- with calibration.csv in the runs (the scripts' --calibration-episodes): <env>__calibration_w1.png,
+  the critic's calibration W1 over training per algorithm and N (mean over seeds, band one std, on
+  the steps every seed has), and <env>__return_vs_calibration.png, each run's final return against
+  its final W1: whether approximation quality goes with performance;
 - missing.txt, when the sweep is incomplete: the runs asked for (DIR/sweep.json, else every
   combination of the environments, algorithms, N and seeds found) that have not finished.
 Runs whose config.json differs in their task (--reward-noise, --action-noise, --sticky-actions,
@@ -76,7 +80,9 @@ class RunResult:
     steps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     returns: np.ndarray = field(default_factory=lambda: np.zeros(0))
     summary: dict = None
-    setting: str = ""  # setting_label of its config: "" for the default objective
+    setting: str = ""
+    calibration_steps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    calibration_w1: np.ndarray = field(default_factory=lambda: np.zeros(0))  # calibration.csv's w1  # setting_label of its config: "" for the default objective
 
     @property
     def finished(self) -> bool:
@@ -115,12 +121,12 @@ def seeds_label(n: int) -> str:
     return f"{n} seed" if n == 1 else f"{n} seeds"
 
 
-def read_eval_csv(path: Path):
-    """eval.csv -> (steps, mean returns), in step order."""
+def read_eval_csv(path: Path, column: str = "mean_return"):
+    """eval.csv (or calibration.csv, column w1) -> (steps, values), in step order."""
     with open(path, newline="") as f:
         rows = [row for row in csv.DictReader(f) if row.get("step")]
     steps = np.array([int(row["step"]) for row in rows], dtype=int)
-    returns = np.array([float(row["mean_return"]) for row in rows])
+    returns = np.array([float(row[column]) for row in rows])
     order = np.argsort(steps, kind="stable")
     return steps[order], returns[order]
 
@@ -142,6 +148,8 @@ def load_runs(sweep_dir: Path) -> list:
         run = RunResult(*key, path=path, setting=setting)
         if (path / "eval.csv").exists():
             run.steps, run.returns = read_eval_csv(path / "eval.csv")
+        if (path / "calibration.csv").exists():
+            run.calibration_steps, run.calibration_w1 = read_eval_csv(path / "calibration.csv", column="w1")
         if (path / "summary.json").exists() and len(run.steps):
             with open(path / "summary.json") as f:
                 run.summary = json.load(f)
@@ -351,7 +359,44 @@ def make_figures(groups: dict, out: Path) -> list:
             fig.suptitle(f"{env}, N = {n}: TD3 against SAC\n({band})", fontsize=11)
             save(fig, out / f"{env}__N{n}__td3_vs_sac.png", written)
             plt.close(fig)
+        calibration_figures(groups, env, algos, ns, out, written, plt)
     return written
+
+
+def calibration_figures(groups: dict, env: str, algos: list, ns: list, out: Path, written: list, plt):
+    """With calibration.csv in the runs: the calibration W1 over training per algorithm and N (mean
+    over seeds, band one std), and each run's final return against its final calibration W1."""
+    keys = [(algo, n) for algo in algos for n in ns
+            if (env, algo, n) in groups and all(len(r.calibration_w1) for r in groups[env, algo, n])]
+    if not keys:
+        return
+    fig, ax = plt.subplots(figsize=(7, 4.3))
+    for i, (algo, n) in enumerate(keys):
+        runs = groups[env, algo, n]
+        common = sorted(set.intersection(*(set(r.calibration_steps.tolist()) for r in runs)))
+        values = np.array([[dict(zip(r.calibration_steps.tolist(), r.calibration_w1))[s] for s in common] for r in runs])
+        line, = ax.plot(common, values.mean(0), label=f"{algo} N = {n} ({seeds_label(len(runs))})", color=f"C{i % 10}")
+        ax.fill_between(common, values.mean(0) - values.std(0), values.mean(0) + values.std(0), color=line.get_color(),
+                        alpha=0.15, linewidth=0)
+    ax.set_title(f"{env}: calibration W1 of the critic's Z(s0, a0) to its rollouts\n(mean over seeds, band: one std)", fontsize=10)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("W1 (return units)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    save(fig, out / f"{env}__calibration_w1.png", written)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(6, 4.3))
+    for i, (algo, n) in enumerate(keys):
+        runs = groups[env, algo, n]
+        ax.scatter([r.calibration_w1[-1] for r in runs], [r.returns[-1] for r in runs], color=f"C{i % 10}",
+                   label=f"{algo} N = {n}", s=18)
+    ax.set_title(f"{env}: final return against final calibration W1, one dot per run", fontsize=10)
+    ax.set_xlabel("final calibration W1")
+    ax.set_ylabel("final evaluation return")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    save(fig, out / f"{env}__return_vs_calibration.png", written)
+    plt.close(fig)
 
 
 # ---------------------------------------------------------------------------------------------

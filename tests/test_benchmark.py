@@ -532,3 +532,22 @@ def test_plot_keeps_risk_and_noise_settings_apart(plot_module, tmp_path):
     assert "## tasks.risky:RiskyChoice-v0__risk-cvar0.25" in summary and "## tasks.risky:RiskyChoice-v0\n" in summary
     rows = list(csv.DictReader(open(tmp_path / "plots" / "summary.csv")))
     assert len(rows) == 3, rows
+
+
+def test_plot_draws_calibration_when_the_runs_have_it(plot_module, tmp_path):
+    base = {"env": "Pendulum-v1", "algo": "sac_qr", "n_quantiles": 7}
+    for seed in (1, 2):
+        write_fake_run(tmp_path / f"s{seed}", {**base, "seed": seed}, [-1000.0, -500.0, -200.0])
+        rows = ["step,w1,mean_error,predicted_q,return_mean,return_std,episodes"]
+        rows += [f"{(i + 1) * 100},{w1},0,0,0,0,10" for i, w1 in enumerate([300.0, 100.0 * seed, 20.0 * seed])]
+        (tmp_path / f"s{seed}" / "calibration.csv").write_text("\n".join(rows) + "\n")
+    runs = plot_module.load_runs(tmp_path)
+    assert [run.calibration_w1.tolist() for run in runs] == [[300.0, 100.0, 20.0], [300.0, 200.0, 40.0]]
+    assert plot_module.main([str(tmp_path), "--bootstrap-reps", "50"]) == 0
+    assert (tmp_path / "plots" / "Pendulum-v1__calibration_w1.png").stat().st_size > 1000
+    assert (tmp_path / "plots" / "Pendulum-v1__return_vs_calibration.png").stat().st_size > 1000
+    (tmp_path / "s1" / "calibration.csv").unlink()  # a group where a seed lacks it: no calibration figure
+    for png in (tmp_path / "plots").glob("*calibration*.png"):
+        png.unlink()
+    assert plot_module.main([str(tmp_path), "--bootstrap-reps", "50"]) == 0
+    assert not list((tmp_path / "plots").glob("*calibration*.png"))
