@@ -1279,7 +1279,7 @@ def train(args: Args) -> dict:
             first_action = actor.act(obs)
         atoms, weights, q = critic_distribution(obs, first_action)
         # the rollouts' torch draws come from a fork of the generator: the training stream is untouched
-        with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        with torch.random.fork_rng(devices=[torch.cuda.current_device()] if device.type == "cuda" else []):
             torch.manual_seed(reset_seed)
             returns = calibration_rollouts(calibration_env, first_action.cpu().numpy(), target_policy,
                                            args.calibration_episodes, reset_seed, args.gamma, device)
