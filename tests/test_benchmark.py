@@ -32,7 +32,7 @@ STEPS, EVAL_FREQ = 300, 100
 # A tiny sweep: every evaluation and checkpoint of a real run, in seconds.
 TINY = ["--envs", ENV, "--total-timesteps", str(STEPS), "--eval-freq", str(EVAL_FREQ), "--eval-episodes", "1"]
 TINY_SCRIPT_FLAGS = ["--", "--hidden-dim", "32", "--batch-size", "32", "--learning-starts", "50",
-                     "--checkpoint-freq", "100", "--no-compile"]
+                     "--checkpoint-freq", "100", "--no-compile", "--calibration-episodes", "0"]
 TIMEOUT_S = 300
 
 

@@ -8,7 +8,6 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from tests.conftest import tiny_for
 
 
 def rollout(env, actions, seed):
