@@ -1,6 +1,6 @@
 """Which way the agents trained on tasks.risky:RiskyChoice-v0 take, per --risk setting and algorithm.
 
-    python bench/risk_choice.py runs/risky [--out FIGDIR]
+    python bench/risk_choice.py runs/risky [--out FIGDIR] [--algos "sac_qr sac_iqn sac_fqf"]
 
 Reads every finished run folder under DIR (at any depth: one sweep folder per setting, as the README's
 commands make them) whose environment is RiskyChoice-v0, rebuilds its final actor from model.pt
@@ -58,7 +58,7 @@ def risky_share(evaluate, run_dir: Path) -> float:
     return (min(max(action, -1.0), 1.0) + 1.0) / 2.0
 
 
-def collect(root: Path) -> list:
+def collect(root: Path, algos=None) -> list:
     evaluate = load_evaluate()
     rows = []
     for config_path in sorted(root.rglob("config.json")):
@@ -66,6 +66,8 @@ def collect(root: Path) -> list:
         with open(config_path) as f:
             config = json.load(f)
         if not config.get("env", "").endswith(TASK) or not (run_dir / "summary.json").exists():
+            continue
+        if algos and config["algo"] not in algos:
             continue
         x = risky_share(evaluate, run_dir)
         rows.append({"setting": setting_name(config), "algo": config["algo"], "seed": int(config["seed"]),
@@ -139,11 +141,12 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="risk_choice.py", description=__doc__.split("\n")[0])
     p.add_argument("root", metavar="DIR", help="folder of the RiskyChoice-v0 runs (searched at any depth)")
     p.add_argument("--out", help="folder of the outputs (default: DIR/plots)")
+    p.add_argument("--algos", help="only these algorithms (space-separated; default: all found)")
     args = p.parse_args(argv)
     root = Path(args.root)
     if not root.is_dir():
         raise UserError(f"{root} is not a folder")
-    rows = collect(root)
+    rows = collect(root, args.algos.split() if args.algos else None)
     if not rows:
         raise UserError(f"{root} holds no finished {TASK} run")
     out = Path(args.out) if args.out else root / "plots"

@@ -1,6 +1,7 @@
 """--risk: the distortions against hand values and closed forms, the staircase weights, IQN's
 distorted estimate, the flags' errors and outputs, and a task where the choice must differ."""
 
+import csv
 import json
 import math
 
@@ -270,3 +271,11 @@ def test_neutral_takes_the_risky_way_and_cvar_the_safe_one(tmp_path):
     neutral = risky_share_of(algo, "neutral", tmp_path)
     cvar = risky_share_of(algo, "cvar", tmp_path, 0.25)
     assert neutral > 0.6 and cvar < 0.4, (neutral, cvar)
+    # bench/risk_choice.py reads the same choices from the run folders
+    from tests.conftest import load_bench
+
+    assert load_bench("risk_choice").main([str(tmp_path)]) == 0
+    rows = {row["setting"]: float(row["risky_share"]) for row in csv.DictReader(open(tmp_path / "plots" / "risk_choice.csv"))}
+    assert rows == {"neutral": pytest.approx(neutral, abs=1e-4), "cvar 0.25": pytest.approx(cvar, abs=1e-4)}
+    assert "| neutral | sac_qr |" in (tmp_path / "plots" / "risk_choice.md").read_text()
+    assert (tmp_path / "plots" / "risk_choice.png").stat().st_size > 1000
