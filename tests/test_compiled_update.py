@@ -14,8 +14,14 @@ from tests.conftest import ALGOS, broken_compile, load_algo, tiny_for
 SHORT = dict(env="Pendulum-v1", total_timesteps=70, learning_starts=50, eval_freq=70, log_freq=10)
 
 
-@pytest.mark.parametrize("name", ALGOS)
-def test_compiled_update_matches_eager(name, read_scalars, tmp_path, capsys):
+# the defaults in every script; and two settings whose code paths differ under compile: cpw's
+# bisection runs eagerly inside the compiled update (a graph break), Beta draws the forced fractions
+CASES = [(name, {}) for name in ALGOS] + [("td3_fqf", dict(risk="cpw")),
+                                          ("sac_iqn", dict(risk="wang", tau_sampling="beta:0.3,0.3"))]
+
+
+@pytest.mark.parametrize("name,extra", CASES, ids=[name + "".join(f"-{v}" for v in extra.values()) for name, extra in CASES])
+def test_compiled_update_matches_eager(name, extra, read_scalars, tmp_path, capsys):
     # inductor draws its own random numbers unless told to call torch's generators: with this the
     # target-policy noise, SAC's actions and IQN's fractions are the eager run's, so the runs compare
     # (in this process: the setting is inductor's config, not an environment variable)
@@ -24,7 +30,7 @@ def test_compiled_update_matches_eager(name, read_scalars, tmp_path, capsys):
     for compiled in (False, True):
         run_name = "compiled" if compiled else "eager"
         with torch._inductor.config.patch(fallback_random=True):
-            m.train(m.Args(**dict(tiny_for(name), **SHORT, compile=compiled, output_dir=str(tmp_path), run_name=run_name)))
+            m.train(m.Args(**dict(tiny_for(name), **SHORT, **extra, compile=compiled, output_dir=str(tmp_path), run_name=run_name)))
         models[compiled] = torch.load(tmp_path / run_name / "model.pt", weights_only=True)
         scalars[compiled] = read_scalars(tmp_path / run_name)
     assert "--compile failed" not in capsys.readouterr().err  # it really ran compiled
