@@ -235,3 +235,18 @@ _E2E_PARAMS = [(name, env_id) for name in ALGOS for env_id in E2E_ENVS]
 def e2e_run(request, e2e_runs):
     """Each (script, env) of ALGOS x E2E_ENVS in turn, as e2e_runs gives it."""
     return e2e_runs(*request.param)
+
+
+@pytest.fixture(scope="session")
+def risky_runs(tmp_path_factory):
+    """sac_qr trained briefly on tasks.risky:RiskyChoice-v0 (1500 steps, seed 1), neutral and CVaR_0.25,
+    the neutral one with 200 calibration rollouts at its one evaluation (its training is the same
+    without them): {"root": folder, "neutral": run folder, "cvar": run folder}, trained once per session."""
+    algo = load_algo("sac_qr")
+    root = tmp_path_factory.mktemp("risky")
+    for risk, param, calibration in [("neutral", None, 200), ("cvar", 0.25, 0)]:
+        algo.train(algo.Args(**dict(tiny_for("sac_qr"), env="tasks.risky:RiskyChoice-v0", n_quantiles=7,
+                                    total_timesteps=1500, learning_starts=300, batch_size=64, hidden_dim=32,
+                                    eval_freq=1500, seed=1, output_dir=str(root), run_name=risk, risk=risk,
+                                    risk_param=param, calibration_episodes=calibration)))
+    return {"root": root, "neutral": root / "neutral", "cvar": root / "cvar"}

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.conftest import load_algo, tiny_for
+from tests.conftest import load_algo
 
 
 # ---------------------------------------------------------------------------------------------
@@ -135,19 +135,15 @@ def test_negative_calibration_episodes(algo, tiny_args):
 # ---------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", ["sac_qr"])
-def test_trained_critic_knows_the_risky_tasks_distribution(name, tmp_path, read_eval_csv):
+def test_trained_critic_knows_the_risky_tasks_distribution(risky_runs, read_eval_csv):
     """RiskyChoice-v0 at x has return 1 + x (p 0.9) or 1 - 4x (p 0.1), spread 5x: a briefly trained
     critic's W1 to its rollouts (200 one-step returns at the final evaluation) is a small part of it,
-    and the critic's own staircase against the closed form is as close."""
-    algo = load_algo(name)
-    args = algo.Args(**dict(tiny_for(name), env="tasks.risky:RiskyChoice-v0", n_quantiles=7, total_timesteps=1500,
-                            learning_starts=300, batch_size=64, hidden_dim=32, eval_freq=1500, seed=1,
-                            output_dir=str(tmp_path), run_name="run", calibration_episodes=200))
-    algo.train(args)
-    _, rows = read_eval_csv(tmp_path / "run" / "calibration.csv")
+    and the critic's own staircase against the closed form is as close (conftest's risky_runs)."""
+    algo = load_algo("sac_qr")
+    run = risky_runs["neutral"]
+    _, rows = read_eval_csv(run / "calibration.csv")
     w1 = float(rows[-1][1])
-    model = torch.load(tmp_path / "run" / "model.pt", map_location="cpu", weights_only=True)
+    model = torch.load(run / "model.pt", map_location="cpu", weights_only=True)
     actor = algo.Actor(1, 1, 32)
     actor.load_state_dict(model["actor"])
     critic = algo.QuantileCritics(1, 1, 32, 7, 2)

@@ -248,34 +248,27 @@ def test_risky_task_rewards():
     assert half in (1.5, -1.0)
 
 
-def risky_share_of(algo, risk, tmp_path, risk_param=None):
-    """Train on RiskyChoice-v0 briefly; x of the final deterministic action."""
-    from tests.conftest import tiny_for
-
-    args = algo.Args(**dict(tiny_for(algo.__name__.removeprefix("algos_")), env="tasks.risky:RiskyChoice-v0",
-                            n_quantiles=7, total_timesteps=1500, learning_starts=300, batch_size=64, hidden_dim=32,
-                            eval_freq=1500, output_dir=str(tmp_path), run_name=risk, risk=risk, risk_param=risk_param,
-                            seed=1))
-    algo.train(args)
-    model = torch.load(tmp_path / risk / "model.pt", map_location="cpu", weights_only=True)
+def final_risky_share(algo, run_dir):
+    """x of a RiskyChoice run's final deterministic action (its model.pt)."""
+    model = torch.load(run_dir / "model.pt", map_location="cpu", weights_only=True)
     actor = algo.Actor(model["obs_dim"], model["act_dim"], model["hidden_dim"])
     actor.load_state_dict(model["actor"])
     with torch.no_grad():
         return (actor.act(torch.ones(1, 1)).item() + 1) / 2
 
 
-def test_neutral_takes_the_risky_way_and_cvar_the_safe_one(tmp_path):
+def test_neutral_takes_the_risky_way_and_cvar_the_safe_one(risky_runs, tmp_path):
     """On RiskyChoice-v0 the mean favours the risky way (+0.5 per unit of x) and CVaR_0.25 the safe
-    one (-1.0): a brief sac_qr run of each must end on its own side."""
+    one (-1.0): a brief sac_qr run of each (conftest's risky_runs) must end on its own side."""
     algo = load_algo("sac_qr")
-    neutral = risky_share_of(algo, "neutral", tmp_path)
-    cvar = risky_share_of(algo, "cvar", tmp_path, 0.25)
+    neutral = final_risky_share(algo, risky_runs["neutral"])
+    cvar = final_risky_share(algo, risky_runs["cvar"])
     assert neutral > 0.6 and cvar < 0.4, (neutral, cvar)
     # bench/risk_choice.py reads the same choices from the run folders
     from tests.conftest import load_bench
 
-    assert load_bench("risk_choice").main([str(tmp_path)]) == 0
-    rows = {row["setting"]: float(row["risky_share"]) for row in csv.DictReader(open(tmp_path / "plots" / "risk_choice.csv"))}
+    assert load_bench("risk_choice").main([str(risky_runs["root"]), "--out", str(tmp_path)]) == 0
+    rows = {row["setting"]: float(row["risky_share"]) for row in csv.DictReader(open(tmp_path / "risk_choice.csv"))}
     assert rows == {"neutral": pytest.approx(neutral, abs=1e-4), "cvar 0.25": pytest.approx(cvar, abs=1e-4)}
-    assert "| neutral | sac_qr |" in (tmp_path / "plots" / "risk_choice.md").read_text()
-    assert (tmp_path / "plots" / "risk_choice.png").stat().st_size > 1000
+    assert "| neutral | sac_qr |" in (tmp_path / "risk_choice.md").read_text()
+    assert (tmp_path / "risk_choice.png").stat().st_size > 1000
