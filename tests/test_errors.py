@@ -7,7 +7,7 @@ import re
 import pytest
 
 from tests import nan_env
-from tests.conftest import cli_flags
+from tests.conftest import cli_flags, tiny_for
 
 
 @pytest.fixture
@@ -78,15 +78,27 @@ def test_non_finite_loss_stops_the_run(algo, tiny_args, run_script, assert_error
     assert (run_dir / "model.pt").is_file()  # saved at those evaluations
 
 
-def test_without_pybullet_only_the_bullet_tasks_are_missing(algo, tiny_args, run_script_argv, assert_error_exit, tmp_path):
+def test_without_pybullet_only_the_bullet_tasks_are_missing(run_script_argv, assert_error_exit, tmp_path):
     """A machine without pybullet (a GPU image, say) still runs the other tasks; a Bullet id then gets
-    one error line that says what is missing."""
+    one error line that says what is missing. As a user meets it (a subprocess) for one script; the
+    others' make_env in-process below."""
     stand_in = tmp_path / "stand_in"
     stand_in.mkdir()
     (stand_in / "pybullet_envs_gymnasium.py").write_text('raise ImportError("No module named pybullet")\n')
-    name = algo.__name__.removeprefix("algos_")
-    flags = cli_flags(**dict(tiny_args, total_timesteps=60, eval_freq=60, output_dir=str(tmp_path / "runs")))
-    proc = run_script_argv(name, "--env", "Pendulum-v1", *flags, pythonpath=[stand_in])
+    flags = cli_flags(**dict(tiny_for("sac_qr"), total_timesteps=60, eval_freq=60, output_dir=str(tmp_path / "runs")))
+    proc = run_script_argv("sac_qr", "--env", "Pendulum-v1", *flags, pythonpath=[stand_in])
     assert proc.returncode == 0, proc.stderr[-2000:]
-    proc = run_script_argv(name, "--env", "HopperBulletEnv-v0", *flags, pythonpath=[stand_in])
+    proc = run_script_argv("sac_qr", "--env", "HopperBulletEnv-v0", *flags, pythonpath=[stand_in])
     assert "pybullet_envs_gymnasium is not installed" in assert_error_exit(proc)
+
+
+def test_make_env_without_pybullet(algo, monkeypatch):
+    import sys
+
+    import gymnasium as gym
+
+    monkeypatch.setitem(sys.modules, "pybullet_envs_gymnasium", None)  # importing it raises ImportError
+    monkeypatch.delitem(gym.registry, "HopperBulletEnv-v0", raising=False)  # as in a process that never imported it
+    algo.make_env("Pendulum-v1").close()
+    with pytest.raises(algo.UserError, match="pybullet_envs_gymnasium is not installed"):
+        algo.make_env("HopperBulletEnv-v0")
