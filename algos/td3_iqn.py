@@ -777,8 +777,10 @@ def calibration_horizon(gamma: float) -> int:
 
 
 def reseed_noise(env: gym.Env, seed):
-    """Give every stochastic-task wrapper of env a stream of its own from `seed` (a list of ints), so
-    that rollouts from one reset seed (one s0) draw independent noise."""
+    """Give the environment's own generator and every stochastic-task wrapper of env a stream of its
+    own from `seed` (a list of ints), after the reset that drew s0: rollouts from one reset seed (one
+    s0) then draw independent transitions, rewards and noise."""
+    env.unwrapped.np_random = np.random.default_rng([*seed, 99])
     while isinstance(env, gym.Wrapper):
         if isinstance(env, SeededNoise):
             env.rng = np.random.default_rng([*seed, env.STREAM])

@@ -86,6 +86,15 @@ def test_rollouts_go_through_the_time_limit_and_stop_at_a_termination(algo):
     np.testing.assert_allclose(soft, 1 + 0.9 + 0.81 - 0.5 * (0.9 + 0.81))
 
 
+def test_rollouts_of_a_stochastic_task_are_independent(algo):
+    # RiskyChoice-v0's own randomness (the env's generator, reseeded with s0's seed at every rollout's
+    # reset) must differ between the rollouts: the risky way loses with frequency 0.1
+    env = gym.make("tasks.risky:RiskyChoice-v0")
+    returns = algo.calibration_rollouts(env, np.array([1.0]), lambda obs: (torch.zeros(1), 0.0), 4000, 3, 0.99, "cpu")
+    assert set(np.unique(returns)) == {2.0, -3.0}
+    assert abs((returns < 0).mean() - 0.1) < 4 * math.sqrt(0.1 * 0.9 / len(returns))
+
+
 def test_reseeded_noise_differs_per_rollout(algo):
     env = algo.make_env("Pendulum-v1", reward_noise=1.0)
     policy = lambda obs: (torch.zeros(1), 0.0)  # noqa: E731
@@ -142,7 +151,7 @@ def test_trained_critic_knows_the_risky_tasks_distribution(risky_runs, read_eval
     algo = load_algo("sac_qr")
     run = risky_runs["neutral"]
     _, rows = read_eval_csv(run / "calibration.csv")
-    w1 = float(rows[-1][1])
+    w1, return_std = float(rows[-1][1]), float(rows[-1][5])
     model = torch.load(run / "model.pt", map_location="cpu", weights_only=True)
     actor = algo.Actor(1, 1, 32)
     actor.load_state_dict(model["actor"])
@@ -153,6 +162,7 @@ def test_trained_critic_knows_the_risky_tasks_distribution(risky_runs, read_eval
         quantiles = critic(torch.ones(1, 1), action)[:, 0]  # (C, N)
     x = (action.item() + 1) / 2
     assert x > 0.5  # the neutral agent's risky way: a wide distribution to learn
+    assert return_std > x  # the 200 rollouts hold both outcomes (a loss share of 0.1: std 0.3 * 5x = 1.5x)
     exact_atoms, exact_weights = np.array([1 + x, 1 - 4 * x]), np.array([0.9, 0.1])
     staircase = quantiles[quantiles.mean(-1).argmin()].numpy()
     to_closed_form = algo.wasserstein1(staircase, np.full(7, 1 / 7), exact_atoms, exact_weights)
