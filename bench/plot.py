@@ -439,8 +439,10 @@ def score_matrices(groups: dict, last_evals: int) -> dict:
             columns = []
             for env in envs:
                 low, high = normalisers[env]
-                runs = [r for r in groups[env, key[0], key[1]] if r.seed in seeds]
-                columns.append([(final_score(r, last_evals) - low) / (high - low) for r in runs])
+                by_seed = {}  # one run per seed, the columns aligned by seed (two folders may share one)
+                for r in groups[env, key[0], key[1]]:
+                    by_seed.setdefault(r.seed, r)
+                columns.append([(final_score(by_seed[s], last_evals) - low) / (high - low) for s in sorted(seeds)])
             across[key] = np.array(columns).T
         if across:
             result[ALL_ENVS] = across

@@ -551,3 +551,14 @@ def test_plot_draws_calibration_when_the_runs_have_it(plot_module, tmp_path):
         png.unlink()
     assert plot_module.main([str(tmp_path), "--bootstrap-reps", "50"]) == 0
     assert not list((tmp_path / "plots").glob("*calibration*.png"))
+
+
+def test_plot_across_environments_with_two_runs_of_one_seed(plot_module, tmp_path):
+    # a seed run twice into one folder (two run folders, same env, algorithm, N, seed): the aggregate
+    # across environments takes one run per seed and stays aligned by seed
+    for folder, env, seed, returns in [("a", "Pendulum-v1", 1, [0.0, 1.0]), ("b", "Pendulum-v1", 1, [0.0, 2.0]),
+                                       ("c", "Pendulum-v1", 2, [0.0, 3.0]), ("d", "MountainCarContinuous-v0", 1, [0.0, 4.0]),
+                                       ("e", "MountainCarContinuous-v0", 2, [0.0, 5.0])]:
+        write_fake_run(tmp_path / folder, {"env": env, "algo": "sac_qr", "n_quantiles": 7, "seed": seed}, returns)
+    assert plot_module.main([str(tmp_path), "--bootstrap-reps", "50"]) == 0
+    assert (tmp_path / "plots" / "rliable" / "all_envs__iqm.png").exists()
