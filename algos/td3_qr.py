@@ -702,7 +702,8 @@ def calibration_figure(atoms, weights, returns, step: int):
 
 
 def open_resumed_csv(path: str, header: list, start_step: int):
-    """A CSV log (file, writer) with its header and the rows a resumed run wrote up to its checkpoint."""
+    """A CSV log (eval.csv, calibration.csv) opened for writing, with its header and the rows a
+    resumed run wrote up to its checkpoint's step -> (file, writer, those rows)."""
     kept = []
     if start_step and os.path.exists(path):
         with open(path, newline="") as f:
@@ -711,7 +712,7 @@ def open_resumed_csv(path: str, header: list, start_step: int):
     writer = csv.writer(file)
     writer.writerows([header, *kept])
     file.flush()
-    return file, writer
+    return file, writer, kept
 
 
 def maybe_compile(fn, enabled: bool, cuda_graphs: bool = False):
@@ -963,20 +964,12 @@ def train(args: Args) -> dict:
 
     with open(os.path.join(run_dir, "config.json"), "w") as f:
         json.dump({**asdict(args), "risk_param": risk_param, "algo": algo, "device": str(device)}, f, indent=2)
-    eval_path = os.path.join(run_dir, "eval.csv")
-    kept_rows = []
-    if start_step and os.path.exists(eval_path):
-        with open(eval_path, newline="") as f:
-            kept_rows = [row for row in csv.reader(f)][1:]
-        kept_rows = [row for row in kept_rows if row and int(row[0]) <= start_step]
     tracker = start_tracking(args, algo, run_dir) if args.track else None
     tracked_videos = set()
     # purge_step hides TensorBoard events a killed run wrote after its checkpoint
     writer = SummaryWriter(run_dir, purge_step=start_step + 1 if start_step else None)
-    eval_file = open(eval_path, "w", newline="")
-    eval_csv = csv.writer(eval_file)
-    eval_csv.writerows([["step", "mean_return", "std_return", "wall_time"], *kept_rows])
-    eval_file.flush()
+    eval_file, eval_csv, kept_rows = open_resumed_csv(os.path.join(run_dir, "eval.csv"),
+                                                      ["step", "mean_return", "std_return", "wall_time"], start_step)
 
     # The update: three plain functions of the method, compiled whole under --compile (on a GPU as
     # CUDA graphs). The batch is sampled outside them; they return device tensors, read only to log.
@@ -1064,9 +1057,9 @@ def train(args: Args) -> dict:
     # TRY NOT TO MODIFY (plumbing): the calibration measure at each evaluation (see the header)
     calibration_env = make_env(args.env, **noise) if args.calibration_episodes else None
     calibration_rng = np.random.default_rng([args.seed, 7, start_step])  # its own stream: s0's seeds
-    calibration_file, calibration_csv = (open_resumed_csv(os.path.join(run_dir, "calibration.csv"),
-                                         ["step", "w1", "mean_error", "predicted_q", "return_mean", "return_std", "episodes"],
-                                         start_step) if args.calibration_episodes else (None, None))
+    calibration_file, calibration_csv, _ = (open_resumed_csv(os.path.join(run_dir, "calibration.csv"),
+                                            ["step", "w1", "mean_error", "predicted_q", "return_mean", "return_std", "episodes"],
+                                            start_step) if args.calibration_episodes else (None, None, None))
 
     def calibrate(step):
         reset_seed = int(calibration_rng.integers(2**31 - 1))

@@ -86,7 +86,7 @@ def test_draw_fractions_uses_the_sampler(iqn, scheme):
 
 
 @pytest.mark.parametrize("text", ["gauss", "beta:0,1", "beta:1", "beta:a,b", "clustered:0", "clustered:x", "uniform:3"])
-def test_bad_tau_sampling(iqn, text, tiny_args):
+def test_bad_tau_sampling(iqn, text):
     for flag in ["tau_sampling", "tau_sampling_target"]:
         with pytest.raises(iqn.UserError) as error:
             iqn.check_args(iqn.Args(**dict(tiny_for(iqn.__name__.removeprefix("algos_")), **{flag: text})))
