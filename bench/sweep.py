@@ -105,6 +105,11 @@ class Settings:
 # ---------------------------------------------------------------------------------------------
 
 
+def plural(count: int, noun: str) -> str:
+    """1 run, 2 runs."""
+    return f"{count} {noun}" if count == 1 else f"{count} {noun}s"
+
+
 def parse_seeds(text: str) -> list:
     """'10' -> seeds 1..10; otherwise a list of seeds and ranges: '3 7', '11-20'."""
     words = text.replace(",", " ").split()
@@ -310,7 +315,7 @@ def run_local(runs: list, settings: Settings, jobs: int, threads: int, gpus: lis
     """Run every unfinished run, `jobs` at a time, spread over `gpus` (gpu_slots) if any.
     Returns the exit status of the sweep."""
     todo = [run for run in runs if run_state(settings.run_dir(run)) != "finished"]
-    print(f"{len(runs)} runs: {len(runs) - len(todo)} finished already, {len(todo)} to run, "
+    print(f"{plural(len(runs), 'run')}: {len(runs) - len(todo)} finished already, {len(todo)} to run, "
           f"{jobs} at a time with {threads} torch thread(s) each; outputs in {settings.output_dir}", flush=True)
     if gpus:
         print(f"spread over {len(gpus)} GPUs: each run gets CUDA_VISIBLE_DEVICES={' or '.join(gpus)}", flush=True)
@@ -382,7 +387,7 @@ def sbatch_command(args, settings: Settings, n_tasks: int, manifest: Path) -> li
 
 def submit_slurm(args, runs: list, settings: Settings) -> int:
     todo = [run for run in runs if run_state(settings.run_dir(run)) != "finished"]
-    print(f"{len(runs)} runs: {len(runs) - len(todo)} finished already, {len(todo)} to submit", flush=True)
+    print(f"{plural(len(runs), 'run')}: {len(runs) - len(todo)} finished already, {len(todo)} to submit", flush=True)
     if not todo:
         return 0
     slurm_dir = Path(settings.output_dir).resolve() / "slurm"
@@ -538,7 +543,7 @@ def main(argv=None) -> int:
             print("# " + shlex.join(sbatch_command(args, settings, len(todo), manifest)))
         for run in todo:
             print(shlex.join(settings.command(run, threads)))
-        print(f"# {len(runs)} runs: {len(runs) - len(todo)} finished already (skipped), {len(todo)} to run",
+        print(f"# {plural(len(runs), 'run')}: {len(runs) - len(todo)} finished already (skipped), {len(todo)} to run",
               file=sys.stderr)
         return 0
 
