@@ -7,11 +7,15 @@ commands make them) whose environment is RiskyChoice-v0, rebuilds its final acto
 (algos/evaluate.py's loader: the Actor of the script that trained it), and reads the share of the
 risky way it takes, x = (a + 1) / 2 of its deterministic action (the task's observation is constant,
 so one action is the whole policy). From x the task's closed forms (algos/tasks/risky.py) give the
-policy's return distribution: mean 1 + 0.5 x, mean of its lower 10 % tail 1 - 4 x.
+policy's return distribution: mean 1 + 0.5 x, mean of its lower 10 % tail 1 - 4 x. Beside x, what
+the final critic says (its distorted value Q_beta of x = 0 and of x = 1, the one the actor's objective
+follows) and the actor's output before its tanh: an actor on one side whose critic ranks the other
+first is stuck, not misinformed.
 
 Writes into FIGDIR (default DIR/plots/): risk_choice.csv (one row per run), risk_choice.md (per
 setting and algorithm: x of each seed, how many seeds chose the risky way, x > 1/2, and the
-closed-form mean and lower tail of the mean x), and risk_choice.png (x per setting and algorithm,
+closed-form mean and lower tail of the mean x, how many critics rank the risky way first, the
+pre-tanh outputs), and risk_choice.png (x per setting and algorithm,
 one dot per seed, the bar their mean).
 """
 
@@ -19,6 +23,7 @@ import argparse
 import csv
 import importlib.util
 import json
+import math
 import sys
 from collections import defaultdict
 from pathlib import Path
@@ -58,6 +63,51 @@ def risky_share(evaluate, run_dir: Path) -> float:
     return (min(max(action, -1.0), 1.0) + 1.0) / 2.0
 
 
+def pre_tanh(x: float) -> float:
+    """u with tanh(u) = 2x - 1, the actor's output before its tanh: at |u| = 4, tanh' = 1 - tanh^2 is
+    1.3e-3, so the actor's gradient through it is about a thousandth of the critic's dQ/da."""
+    a = min(max(2.0 * x - 1.0, -1.0 + 1e-7), 1.0 - 1e-7)
+    return 0.5 * math.log((1.0 + a) / (1.0 - a))
+
+
+def critic_risk_values(evaluate, run_dir: Path, config: dict) -> tuple:
+    """(Q_beta(safe), Q_beta(risky)): the final critic's distorted value of x = 0 and x = 1, the value the
+    actor's objective follows (TD3: critic 1; SAC: the lower of the critics), read with each script's
+    own functions (QR: its staircase weights; IQN: its quantiles at beta of a 1000-point grid; FQF: at
+    the fractions its FPN proposes). Where the actor sits on one side and its critic ranks the other
+    first, the critic knew and the actor did not move."""
+    import torch
+
+    model = evaluate.load_model(run_dir / "model.pt")
+    script = evaluate.load_script(model["algo"])
+    risk, eta = config.get("risk", "neutral"), config.get("risk_param")
+    obs, actions = torch.ones(2, model["obs_dim"]), torch.tensor([[-1.0], [1.0]])  # x = 0, x = 1
+    base, _, strategy = model["algo"].partition("_")
+    with torch.no_grad():
+        if strategy == "qr":
+            critic = script.QuantileCritics(model["obs_dim"], model["act_dim"], model["hidden_dim"],
+                                            model["n_quantiles"], model["n_critics"])
+            critic.load_state_dict(model["critic"])
+            edges = torch.linspace(0, 1, model["n_quantiles"] + 1)
+            weights = None if risk == "neutral" else script.staircase_weights(edges, risk, eta)
+            q = script.risk_q_value(critic(obs, actions), weights)  # (C, 2)
+        else:
+            critic = script.ImplicitQuantileCritics(model["obs_dim"], model["act_dim"], model["hidden_dim"],
+                                                    model["embedding_dim"], model["n_cosines"], model["n_critics"])
+            critic.load_state_dict(model["critic"])
+            if strategy == "iqn":
+                grid = (torch.arange(1000) + 0.5) / 1000
+                q = critic(obs, actions, script.distortion(grid, risk, eta)).mean(-1)  # (C, 2)
+            else:
+                fpn = script.FractionProposals(model["embedding_dim"], model["n_quantiles"], model["n_critics"])
+                fpn.load_state_dict(model["fpn"])
+                features = critic.state_action_features(obs, actions)
+                taus, _ = fpn(features)
+                q = script.risk_q_value(taus, critic(features, script.midpoint_fractions(taus)), risk, eta)
+    q = q[0] if base == "td3" else q.min(dim=0).values
+    return float(q[0]), float(q[1])
+
+
 def collect(root: Path, algos=None) -> list:
     evaluate = load_evaluate()
     rows = []
@@ -70,10 +120,12 @@ def collect(root: Path, algos=None) -> list:
         if algos and config["algo"] not in algos:
             continue
         x = risky_share(evaluate, run_dir)
+        q_safe, q_risky = critic_risk_values(evaluate, run_dir, config)
         rows.append({"setting": setting_name(config), "algo": config["algo"], "seed": int(config["seed"]),
                      "n_quantiles": int(config["n_quantiles"]), "risky_share": round(x, 4),
                      "mean_return": round(1 + 0.5 * x, 4), "lower_tail_10": round(1 - 4 * x, 4),
-                     "run": str(run_dir.relative_to(root))})
+                     "pre_tanh": round(pre_tanh(x), 3), "critic_q_safe": round(q_safe, 4),
+                     "critic_q_risky": round(q_risky, 4), "run": str(run_dir.relative_to(root))})
     return rows
 
 
@@ -95,14 +147,19 @@ def algo_key(algo: str):
 def markdown(groups: dict) -> str:
     lines = ["# Which way the agents take on RiskyChoice-v0", "",
              "x: the share of the risky way of the final deterministic action (0 safe, 1 risky); risky: seeds with x > 1/2.",
-             "Mean and lower 10 % tail: of the return distribution of the mean x, in closed form (1 + 0.5 x and 1 - 4 x).", "",
-             "| setting | algorithm | x per seed | risky | mean x | mean return | lower 10 % tail |",
-             "|---|---|---|---:|---:|---:|---:|"]
+             "Mean and lower 10 % tail: of the return distribution of the mean x, in closed form (1 + 0.5 x and 1 - 4 x).",
+             "Critic ranks risky first: seeds whose final critic gives x = 1 a higher distorted value Q_beta than x = 0",
+             "(the value the actor's objective follows); pre-tanh: the actor's output before its tanh, per seed.", "",
+             "| setting | algorithm | x per seed | risky | mean x | mean return | lower 10 % tail | critic ranks risky first | pre-tanh per seed |",
+             "|---|---|---|---:|---:|---:|---:|---:|---|"]
     for (setting, algo), runs in groups.items():
         xs = [r["risky_share"] for r in runs]
         mean = sum(xs) / len(xs)
+        pre = [r["pre_tanh"] for r in runs]
         lines.append(f"| {setting} | {algo} | {' / '.join(f'{x:.2f}' for x in xs)} | {sum(x > 0.5 for x in xs)} of {len(xs)} | "
-                     f"{mean:.2f} | {1 + 0.5 * mean:.2f} | {1 - 4 * mean:.2f} |")
+                     f"{mean:.2f} | {1 + 0.5 * mean:.2f} | {1 - 4 * mean:.2f} | "
+                     f"{sum(r['critic_q_risky'] > r['critic_q_safe'] for r in runs)} of {len(xs)} | "
+                     f"{' / '.join(f'{u:.1f}' for u in pre)} |")
     return "\n".join(lines) + "\n"
 
 

@@ -268,7 +268,13 @@ def test_neutral_takes_the_risky_way_and_cvar_the_safe_one(risky_runs, tmp_path)
     from tests.conftest import load_bench
 
     assert load_bench("risk_choice").main([str(risky_runs["root"]), "--out", str(tmp_path)]) == 0
-    rows = {row["setting"]: float(row["risky_share"]) for row in csv.DictReader(open(tmp_path / "risk_choice.csv"))}
-    assert rows == {"neutral": pytest.approx(neutral, abs=1e-4), "cvar 0.25": pytest.approx(cvar, abs=1e-4)}
+    rows = {row["setting"]: row for row in csv.DictReader(open(tmp_path / "risk_choice.csv"))}
+    shares = {setting: float(row["risky_share"]) for setting, row in rows.items()}
+    assert shares == {"neutral": pytest.approx(neutral, abs=1e-4), "cvar 0.25": pytest.approx(cvar, abs=1e-4)}
+    # and the critics' own ranking: the neutral critic values the risky way more, the CVaR one the safe way
+    # (true values: Q 1 against 1.5; CVaR_0.25 1 against 0); pre-tanh is atanh(2x - 1)
+    value = {setting: (float(row["critic_q_safe"]), float(row["critic_q_risky"])) for setting, row in rows.items()}
+    assert value["neutral"][1] > value["neutral"][0] and value["cvar 0.25"][0] > value["cvar 0.25"][1], value
+    assert float(rows["neutral"]["pre_tanh"]) == pytest.approx(math.atanh(2 * neutral - 1), abs=2e-3)
     assert "| neutral | sac_qr |" in (tmp_path / "risk_choice.md").read_text()
     assert (tmp_path / "risk_choice.png").stat().st_size > 1000
