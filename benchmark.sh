@@ -8,7 +8,8 @@
 #   ./benchmark.sh --dry-run ...         print one command per run, run nothing
 #   ./benchmark.sh --slurm --partition gpu --time 24:00:00 --cpus-per-task 4 --gpus 1 ...
 #                                        submit the sweep as one SLURM job array
-#   ./benchmark.sh --plot runs/benchmark figures and tables of a sweep (in runs/benchmark/plots/)
+#   ./benchmark.sh --plot runs/benchmark figures and tables of a sweep (in runs/benchmark/plots/;
+#                                        several folders: drawn together)
 #   ./benchmark.sh --speed [args]        steps/s of every script (bench/speed.py)
 #   ./benchmark.sh --help                every flag
 #

@@ -1,9 +1,10 @@
 """The paper's figures and tables from a sweep's finished runs.
 
-    python bench/plot.py DIR [--out FIGDIR]        (benchmark.sh --plot DIR calls this)
+    python bench/plot.py DIR [DIR ...] [--out FIGDIR]        (benchmark.sh --plot DIR calls this)
 
 Reads every run folder of DIR (config.json, eval.csv, summary.json; a folder with summary.json is a
-finished run; only finished runs are used) and writes into FIGDIR (default DIR/plots/):
+finished run; only finished runs are used; of several DIRs, e.g. one sweep per setting, all together)
+and writes into FIGDIR (default the first DIR/plots/):
 
 - learning curves, x = environment steps, y = evaluation return (eval.csv's mean over the
   evaluation episodes), the line the mean over seeds and the band one standard deviation over seeds
@@ -35,6 +36,8 @@ finished run; only finished runs are used) and writes into FIGDIR (default DIR/p
   the critic's calibration W1 over training per algorithm and N (mean over seeds, band one std, on
   the steps every seed has), and <env>__return_vs_calibration.png, each run's final return against
   its final W1: whether approximation quality goes with performance;
+- <env>__<algo>__N<n>__settings.png, where one environment, algorithm and N ran in two or more
+  settings (below): their return curves on one axes, beside their calibration W1;
 - missing.txt, when the sweep is incomplete: the runs asked for (DIR/sweep.json, else every
   combination of the environments, algorithms, N and seeds found) that have not finished.
 Runs whose config.json differs in their task (--reward-noise, --action-noise, --sticky-actions,
@@ -80,9 +83,9 @@ class RunResult:
     steps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     returns: np.ndarray = field(default_factory=lambda: np.zeros(0))
     summary: dict = None
-    setting: str = ""
+    setting: str = ""  # setting_label of its config: "" for the default task and objective
     calibration_steps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
-    calibration_w1: np.ndarray = field(default_factory=lambda: np.zeros(0))  # calibration.csv's w1  # setting_label of its config: "" for the default objective
+    calibration_w1: np.ndarray = field(default_factory=lambda: np.zeros(0))  # calibration.csv's w1
 
     @property
     def finished(self) -> bool:
@@ -360,7 +363,47 @@ def make_figures(groups: dict, out: Path) -> list:
             save(fig, out / f"{env}__N{n}__td3_vs_sac.png", written)
             plt.close(fig)
         calibration_figures(groups, env, algos, ns, out, written, plt)
+    settings_figures(groups, out, written, plt)
     return written
+
+
+def settings_figures(groups: dict, out: Path, written: list, plt):
+    """Where one environment, algorithm and N were run in two or more settings (the default task, a
+    noisy one, a forced --tau-sampling, ...; from one or several sweep folders): the settings' return
+    curves on one axes, beside their calibration W1 when every run has it:
+    <env>__<algo>__N<n>__settings.png."""
+    by_setting = defaultdict(dict)  # (env, algo, n) -> {setting: runs}
+    for (_, algo, n), runs in groups.items():
+        by_setting[runs[0].env, algo, n][runs[0].setting] = runs
+    for (env, algo, n), settings in sorted(by_setting.items(), key=lambda kv: (kv[0][0], algo_order(kv[0][1]), kv[0][2])):
+        if len(settings) < 2:
+            continue
+        names = sorted(settings)
+        calibrated = all(len(r.calibration_w1) for runs in settings.values() for r in runs)
+        fig, axes = plt.subplots(1, 2 if calibrated else 1, figsize=(11 if calibrated else 6, 4.3), squeeze=False)
+        for i, name in enumerate(names):
+            draw(axes[0, 0], settings[name], name or "default", f"C{i % 10}")
+        finish_axes(axes[0, 0], f"{env}, {algo}, N = {n}: settings\n(mean over seeds ± 1 std)")
+        if calibrated:
+            ax = axes[0, 1]
+            for i, name in enumerate(names):
+                draw_calibration(ax, settings[name], name or "default", f"C{i % 10}")
+            ax.set_title("calibration W1 of the critic's Z(s0, a0) to its rollouts", fontsize=10)
+            ax.set_xlabel("environment steps")
+            ax.set_ylabel("W1 (return units)")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
+        save(fig, out / f"{env}__{algo}__N{n}__settings.png", written)
+        plt.close(fig)
+
+
+def draw_calibration(ax, runs: list, label: str, color):
+    """The calibration W1 over training of runs: mean over seeds, band one std, on the steps all have."""
+    common = sorted(set.intersection(*(set(r.calibration_steps.tolist()) for r in runs)))
+    values = np.array([[dict(zip(r.calibration_steps.tolist(), r.calibration_w1))[s] for s in common] for r in runs])
+    ax.plot(common, values.mean(0), label=f"{label} ({seeds_label(len(runs))})", color=color)
+    ax.fill_between(common, values.mean(0) - values.std(0), values.mean(0) + values.std(0), color=color,
+                    alpha=0.15, linewidth=0)
 
 
 def calibration_figures(groups: dict, env: str, algos: list, ns: list, out: Path, written: list, plt):
@@ -372,12 +415,7 @@ def calibration_figures(groups: dict, env: str, algos: list, ns: list, out: Path
         return
     fig, ax = plt.subplots(figsize=(7, 4.3))
     for i, (algo, n) in enumerate(keys):
-        runs = groups[env, algo, n]
-        common = sorted(set.intersection(*(set(r.calibration_steps.tolist()) for r in runs)))
-        values = np.array([[dict(zip(r.calibration_steps.tolist(), r.calibration_w1))[s] for s in common] for r in runs])
-        line, = ax.plot(common, values.mean(0), label=f"{algo} N = {n} ({seeds_label(len(runs))})", color=f"C{i % 10}")
-        ax.fill_between(common, values.mean(0) - values.std(0), values.mean(0) + values.std(0), color=line.get_color(),
-                        alpha=0.15, linewidth=0)
+        draw_calibration(ax, groups[env, algo, n], f"{algo} N = {n}", f"C{i % 10}")
     ax.set_title(f"{env}: calibration W1 of the critic's Z(s0, a0) to its rollouts\n(mean over seeds, band: one std)", fontsize=10)
     ax.set_xlabel("environment steps")
     ax.set_ylabel("W1 (return units)")
@@ -654,8 +692,9 @@ def missing_report(sweep_dir: Path, runs: list) -> list:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="benchmark.sh --plot", description=__doc__.split("\n")[0])
-    p.add_argument("sweep_dir", metavar="DIR", help="the sweep's --output-dir")
-    p.add_argument("--out", help="folder for the figures and tables (default: DIR/plots)")
+    p.add_argument("sweep_dirs", metavar="DIR", nargs="+",
+                   help="the sweep's --output-dir; several: their runs drawn together (e.g. one sweep per setting)")
+    p.add_argument("--out", help="folder for the figures and tables (default: the first DIR/plots)")
     p.add_argument("--bootstrap-reps", type=int, default=int(os.environ.get("RLIABLE_REPS", 2000)),
                    help="bootstrap resamples of rliable's confidence intervals (default: $RLIABLE_REPS or 2000; "
                         "rliable's own default, 50000, takes minutes per sweep)")
@@ -664,14 +703,23 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.bootstrap_reps < 1 or args.last_evals < 1:
         raise UserError("--bootstrap-reps and --last-evals must be at least 1")
-    sweep_dir = Path(args.sweep_dir)
-    if not sweep_dir.is_dir():
-        raise UserError(f"{sweep_dir} is not a folder")
-    runs = load_runs(sweep_dir)
-    finished = [run for run in runs if run.finished]
+    sweep_dirs = [Path(d) for d in args.sweep_dirs]
+    for sweep_dir in sweep_dirs:
+        if not sweep_dir.is_dir():
+            raise UserError(f"{sweep_dir} is not a folder")
+    runs_of = {sweep_dir: load_runs(sweep_dir) for sweep_dir in sweep_dirs}
+    finished, seen = [], {}
+    for sweep_dir, runs in runs_of.items():
+        for run in runs:
+            if not run.finished:
+                continue
+            key = (run.task, run.algo, run.n_quantiles, run.seed)
+            if seen.setdefault(key, sweep_dir) != sweep_dir:  # two sweeps of one setting: drawn as two seeds
+                raise UserError(f"{run.name} ({run.task}) is in two of the folders: {seen[key]} and {sweep_dir}")
+            finished.append(run)
     if not finished:
-        raise UserError(f"{sweep_dir} has no finished run (a run folder with summary.json)")
-    out = Path(args.out) if args.out else sweep_dir / "plots"
+        raise UserError(f"{' '.join(map(str, sweep_dirs))}: no finished run (a run folder with summary.json)")
+    out = Path(args.out) if args.out else sweep_dirs[0] / "plots"
     out.mkdir(parents=True, exist_ok=True)
 
     groups = defaultdict(list)
@@ -687,7 +735,8 @@ def main(argv=None) -> int:
     (out / "compute_time.md").write_text(compute_time_markdown(compute))
     aggregates = rliable_outputs(groups, out / "rliable", args.bootstrap_reps, args.last_evals)
 
-    missing = missing_report(sweep_dir, runs)
+    missing = [line if len(sweep_dirs) == 1 else f"{sweep_dir}: {line}"
+               for sweep_dir, runs in runs_of.items() for line in missing_report(sweep_dir, runs)]
     (out / "missing.txt").unlink(missing_ok=True)
     print(f"{len(finished)} finished runs in {len(groups)} groups (env, algorithm, N): "
           f"{len(figures)} figures, summary.md/.csv, compute_time.md/.csv in {out}; rliable's IQM, "

@@ -465,8 +465,8 @@ def parse_args(argv):
         description="Seed sweeps of the algos/ scripts (defaults: the paper's sweep, 540 runs), on this "
                     "machine or as a SLURM job array. Finished runs are skipped and unfinished ones resumed, "
                     "so the same command, run again, picks up what is missing.",
-        epilog="other modes:  benchmark.sh --plot DIR [--out FIGDIR]   figures and tables of a sweep\n"
-               "              benchmark.sh --speed [args]             steps/s of every script (bench/speed.py)\n"
+        epilog="other modes:  benchmark.sh --plot DIR [DIR ...] [--out FIGDIR]   figures and tables of sweeps\n"
+               "              benchmark.sh --speed [args]                              steps/s of every script (bench/speed.py)\n"
                "flags after a lone -- go to every script, e.g.  benchmark.sh -- --hidden-dim 64")
     p.add_argument("--algos", default=" ".join(ALGOS), help="algorithms, i.e. scripts algos/<name>.py (default: all six)")
     p.add_argument("--envs", default=" ".join(ENVS), help="environments (default: the paper's three)")

@@ -562,3 +562,31 @@ def test_plot_across_environments_with_two_runs_of_one_seed(plot_module, tmp_pat
         write_fake_run(tmp_path / folder, {"env": env, "algo": "sac_qr", "n_quantiles": 7, "seed": seed}, returns)
     assert plot_module.main([str(tmp_path), "--bootstrap-reps", "50"]) == 0
     assert (tmp_path / "plots" / "rliable" / "all_envs__iqm.png").exists()
+
+
+def test_plot_of_several_sweep_folders_draws_their_settings_together(plot_module, tmp_path):
+    # one sweep folder per setting (the run names collide across them): drawn together, a settings figure
+    base = {"env": "Pendulum-v1", "algo": "sac_iqn", "n_quantiles": 7}
+    for sweep, extra, returns in [("uniform", {}, [-900.0, -300.0]), ("beta", {"tau_sampling": "beta:0.3,0.3"}, [-900.0, -600.0])]:
+        for seed in (1, 2):
+            run = tmp_path / sweep / f"Pendulum-v1__sac_iqn__N7__s{seed}"
+            write_fake_run(run, {**base, **extra, "seed": seed}, returns)
+            (run / "calibration.csv").write_text("step,w1,mean_error,predicted_q,return_mean,return_std,episodes\n"
+                                                 "100,50,0,0,0,0,10\n200,20,0,0,0,0,10\n")
+    out = tmp_path / "figs"
+    assert plot_module.main([str(tmp_path / "uniform"), str(tmp_path / "beta"), "--out", str(out), "--bootstrap-reps", "50"]) == 0
+    rows = {row["env"]: row for row in csv.DictReader(open(out / "summary.csv"))}
+    assert sorted(rows) == ["Pendulum-v1", "Pendulum-v1__tau-beta0.3,0.3"]
+    assert float(rows["Pendulum-v1__tau-beta0.3,0.3"]["final_return_mean"]) == -600.0
+    assert (out / "Pendulum-v1__sac_iqn__N7__settings.png").stat().st_size > 1000
+    # one folder alone has one setting: no settings figure
+    assert plot_module.main([str(tmp_path / "beta"), "--bootstrap-reps", "50"]) == 0
+    assert not list((tmp_path / "beta" / "plots").glob("*settings*"))
+
+
+def test_plot_of_one_run_in_two_folders_is_an_error(plot_module, tmp_path, capsys):
+    for sweep in ("a", "b"):
+        write_fake_run(tmp_path / sweep / "Pendulum-v1__sac_qr__N7__s1",
+                       {"env": "Pendulum-v1", "algo": "sac_qr", "n_quantiles": 7, "seed": 1}, [0.0, 1.0])
+    with pytest.raises(plot_module.UserError, match="Pendulum-v1__sac_qr__N7__s1 .* is in two of the folders"):
+        plot_module.main([str(tmp_path / "a"), str(tmp_path / "b")])
