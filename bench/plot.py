@@ -34,8 +34,10 @@ and writes into FIGDIR (default the first DIR/plots/):
     evaluation of any run in it; an algorithm and N enter with the seeds it has in every environment;
 - with calibration.csv in the runs (the scripts' --calibration-episodes): <env>__calibration_w1.png,
   the critic's calibration W1 over training per algorithm and N (mean over seeds, band one std, on
-  the steps every seed has), and <env>__return_vs_calibration.png, each run's final return against
-  its final W1: whether approximation quality goes with performance;
+  the steps every seed has), and <env>__return_vs_calibration.png, each run's return against its
+  W1 (each the mean of its last --last-evals evaluations): whether approximation quality goes with
+  performance; calibration.csv / calibration.md, the two per algorithm and N over seeds and, per
+  environment, Spearman's rank correlation of the two over its runs;
 - <env>__<algo>__N<n>__settings.png, where one environment, algorithm and N ran in two or more
   settings (below): their return curves on one axes, beside their calibration W1;
 - missing.txt, when the sweep is incomplete: the runs asked for (DIR/sweep.json, else every
@@ -311,7 +313,7 @@ def save(fig, path: Path, written: list):
     written.append(path)
 
 
-def make_figures(groups: dict, out: Path) -> list:
+def make_figures(groups: dict, out: Path, last_evals: int = 5) -> list:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -362,7 +364,7 @@ def make_figures(groups: dict, out: Path) -> list:
             fig.suptitle(f"{env}, N = {n}: TD3 against SAC\n({band})", fontsize=11)
             save(fig, out / f"{env}__N{n}__td3_vs_sac.png", written)
             plt.close(fig)
-        calibration_figures(groups, env, algos, ns, out, written, plt)
+        calibration_figures(groups, env, algos, ns, out, written, plt, last_evals)
     settings_figures(groups, out, written, plt)
     return written
 
@@ -379,12 +381,12 @@ def settings_figures(groups: dict, out: Path, written: list, plt):
         if len(settings) < 2:
             continue
         names = sorted(settings)
-        calibrated = all(len(r.calibration_w1) for runs in settings.values() for r in runs)
-        fig, axes = plt.subplots(1, 2 if calibrated else 1, figsize=(11 if calibrated else 6, 4.3), squeeze=False)
+        with_w1 = all(calibrated(runs) for runs in settings.values())
+        fig, axes = plt.subplots(1, 2 if with_w1 else 1, figsize=(11 if with_w1 else 6, 4.3), squeeze=False)
         for i, name in enumerate(names):
             draw(axes[0, 0], settings[name], name or "default", f"C{i % 10}")
         finish_axes(axes[0, 0], f"{env}, {algo}, N = {n}: settings\n(mean over seeds ± 1 std)")
-        if calibrated:
+        if with_w1:
             ax = axes[0, 1]
             for i, name in enumerate(names):
                 draw_calibration(ax, settings[name], name or "default", f"C{i % 10}")
@@ -406,11 +408,10 @@ def draw_calibration(ax, runs: list, label: str, color):
                     alpha=0.15, linewidth=0)
 
 
-def calibration_figures(groups: dict, env: str, algos: list, ns: list, out: Path, written: list, plt):
+def calibration_figures(groups: dict, env: str, algos: list, ns: list, out: Path, written: list, plt, last_evals: int):
     """With calibration.csv in the runs: the calibration W1 over training per algorithm and N (mean
     over seeds, band one std), and each run's final return against its final calibration W1."""
-    keys = [(algo, n) for algo in algos for n in ns
-            if (env, algo, n) in groups and all(len(r.calibration_w1) for r in groups[env, algo, n])]
+    keys = [(algo, n) for algo in algos for n in ns if (env, algo, n) in groups and calibrated(groups[env, algo, n])]
     if not keys:
         return
     fig, ax = plt.subplots(figsize=(7, 4.3))
@@ -426,11 +427,12 @@ def calibration_figures(groups: dict, env: str, algos: list, ns: list, out: Path
     fig, ax = plt.subplots(figsize=(6, 4.3))
     for i, (algo, n) in enumerate(keys):
         runs = groups[env, algo, n]
-        ax.scatter([r.calibration_w1[-1] for r in runs], [r.returns[-1] for r in runs], color=f"C{i % 10}",
-                   label=f"{algo} N = {n}", s=18)
-    ax.set_title(f"{env}: final return against final calibration W1, one dot per run", fontsize=10)
-    ax.set_xlabel("final calibration W1")
-    ax.set_ylabel("final evaluation return")
+        ax.scatter([calibration_score(r, last_evals) for r in runs], [final_score(r, last_evals) for r in runs],
+                   color=f"C{i % 10}", label=f"{algo} N = {n}", s=18)
+    ax.set_title(f"{env}: return against calibration W1, one dot per run\n(each the mean of the run's last "
+                 f"{last_evals} evaluations)", fontsize=10)
+    ax.set_xlabel("calibration W1")
+    ax.set_ylabel("evaluation return")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     save(fig, out / f"{env}__return_vs_calibration.png", written)
@@ -449,6 +451,57 @@ warnings.filterwarnings("ignore", message="random_state is deprecated", category
 def final_score(run: RunResult, last_evals: int) -> float:
     """A run's score: the mean of its last `last_evals` evaluations (the last one alone is noisier)."""
     return float(np.mean(run.returns[-last_evals:]))
+
+
+def calibration_score(run: RunResult, last_evals: int) -> float:
+    """A run's calibration: the mean W1 of its last `last_evals` calibrations (each from another s0)."""
+    return float(np.mean(run.calibration_w1[-last_evals:]))
+
+
+def spearman(x, y) -> float:
+    """Spearman's rank correlation of two equally long samples (ranks 0..n-1; ties broken by order)."""
+    rx, ry = (np.argsort(np.argsort(np.asarray(v, dtype=float), kind="stable")) for v in (x, y))
+    return float(np.corrcoef(rx, ry)[0, 1])
+
+
+def calibrated(runs: list) -> bool:
+    return all(len(r.calibration_w1) for r in runs)
+
+
+def calibration_rows(groups: dict, last_evals: int) -> tuple:
+    """Per (env, algo, N) whose runs all have calibration.csv: the return score and the calibration
+    score over seeds; per env, Spearman's correlation of the two over all its calibrated runs."""
+    rows, per_env = [], defaultdict(list)
+    for (env, algo, n), runs in groups.items():
+        if not calibrated(runs):
+            continue
+        returns = [final_score(r, last_evals) for r in runs]
+        w1 = [calibration_score(r, last_evals) for r in runs]
+        per_env[env] += list(zip(returns, w1))
+        rows.append({"env": env, "algo": algo, "n_quantiles": n, "seeds": len(runs),
+                     "return_mean": mean_std(returns)[0], "return_std": mean_std(returns)[1],
+                     "w1_mean": mean_std(w1)[0], "w1_std": mean_std(w1)[1]})
+    correlations = {env: (spearman(*zip(*pairs)), len(pairs)) for env, pairs in per_env.items() if len(pairs) >= 3}
+    return rows, correlations
+
+
+def calibration_markdown(rows: list, correlations: dict, last_evals: int) -> str:
+    lines = ["# Calibration: the critic's Z(s0, a0) against its rollouts' returns", "",
+             f"Per run: return = the mean of its last {last_evals} evaluation returns, W1 = the mean of its last "
+             f"{last_evals} calibration W1s (each at another s0); mean ± std over seeds. rho: Spearman's rank "
+             "correlation of the two over every run of the environment (negative: the better calibrated "
+             "runs, lower W1, return more).", ""]
+    for env in sorted({row["env"] for row in rows}):
+        rho = correlations.get(env)
+        lines += [f"## {env}", ""]
+        if rho:
+            lines += [f"rho = {rho[0]:.2f} over {rho[1]} runs", ""]
+        lines += ["| algorithm | N | seeds | return | calibration W1 |", "|---|---:|---:|---:|---:|"]
+        for row in [r for r in rows if r["env"] == env]:
+            lines.append(f"| {row['algo']} | {row['n_quantiles']} | {row['seeds']} | "
+                         f"{pm(row['return_mean'], row['return_std'])} | {pm(row['w1_mean'], row['w1_std'])} |")
+        lines.append("")
+    return "\n".join(lines)
 
 
 def score_matrices(groups: dict, last_evals: int) -> dict:
@@ -727,13 +780,17 @@ def main(argv=None) -> int:
         groups[run.task, run.algo, run.n_quantiles].append(run)  # a setting (--risk) is an environment of its own
     groups = dict(groups)
 
-    figures = make_figures(groups, out)
+    figures = make_figures(groups, out, args.last_evals)
     summary, compute = summary_rows(groups), compute_time_rows(groups)
     write_csv(out / "summary.csv", summary)
     write_csv(out / "compute_time.csv", compute)
     (out / "summary.md").write_text(summary_markdown(summary))
     (out / "compute_time.md").write_text(compute_time_markdown(compute))
     aggregates = rliable_outputs(groups, out / "rliable", args.bootstrap_reps, args.last_evals)
+    calibration, correlations = calibration_rows(groups, args.last_evals)
+    if calibration:
+        write_csv(out / "calibration.csv", calibration)
+        (out / "calibration.md").write_text(calibration_markdown(calibration, correlations, args.last_evals))
 
     missing = [line if len(sweep_dirs) == 1 else f"{sweep_dir}: {line}"
                for sweep_dir, runs in runs_of.items() for line in missing_report(sweep_dir, runs)]

@@ -546,6 +546,10 @@ def test_plot_draws_calibration_when_the_runs_have_it(plot_module, tmp_path):
     assert plot_module.main([str(tmp_path), "--bootstrap-reps", "50"]) == 0
     assert (tmp_path / "plots" / "Pendulum-v1__calibration_w1.png").stat().st_size > 1000
     assert (tmp_path / "plots" / "Pendulum-v1__return_vs_calibration.png").stat().st_size > 1000
+    # scores: the mean of the last 5 evaluations (all 3 here); seed 1 W1 140, seed 2 180
+    row, = csv.DictReader(open(tmp_path / "plots" / "calibration.csv"))
+    assert float(row["return_mean"]) == pytest.approx(-1700 / 3, rel=1e-5)
+    assert float(row["w1_mean"]) == pytest.approx(160.0) and float(row["w1_std"]) == pytest.approx(20.0)
     (tmp_path / "s1" / "calibration.csv").unlink()  # a group where a seed lacks it: no calibration figure
     for png in (tmp_path / "plots").glob("*calibration*.png"):
         png.unlink()
@@ -590,3 +594,10 @@ def test_plot_of_one_run_in_two_folders_is_an_error(plot_module, tmp_path, capsy
                        {"env": "Pendulum-v1", "algo": "sac_qr", "n_quantiles": 7, "seed": 1}, [0.0, 1.0])
     with pytest.raises(plot_module.UserError, match="Pendulum-v1__sac_qr__N7__s1 .* is in two of the folders"):
         plot_module.main([str(tmp_path / "a"), str(tmp_path / "b")])
+
+
+def test_spearman_rank_correlation(plot_module):
+    assert plot_module.spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
+    assert plot_module.spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+    # ranks (0 1 2 3) against (0 2 1 3): 1 - 6 * 2 / (4 * 15) = 0.8
+    assert plot_module.spearman([0.1, 0.2, 0.3, 0.4], [5, 7, 6, 100]) == pytest.approx(0.8)
