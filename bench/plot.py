@@ -88,6 +88,7 @@ class RunResult:
     setting: str = ""  # setting_label of its config: "" for the default task and objective
     calibration_steps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     calibration_w1: np.ndarray = field(default_factory=lambda: np.zeros(0))  # calibration.csv's w1
+    calibration_bias: np.ndarray = field(default_factory=lambda: np.zeros(0))  # its mean_error
 
     @property
     def finished(self) -> bool:
@@ -155,6 +156,7 @@ def load_runs(sweep_dir: Path) -> list:
             run.steps, run.returns = read_eval_csv(path / "eval.csv")
         if (path / "calibration.csv").exists():
             run.calibration_steps, run.calibration_w1 = read_eval_csv(path / "calibration.csv", column="w1")
+            _, run.calibration_bias = read_eval_csv(path / "calibration.csv", column="mean_error")
         if (path / "summary.json").exists() and len(run.steps):
             with open(path / "summary.json") as f:
                 run.summary = json.load(f)
@@ -477,10 +479,12 @@ def calibration_rows(groups: dict, last_evals: int) -> tuple:
             continue
         returns = [final_score(r, last_evals) for r in runs]
         w1 = [calibration_score(r, last_evals) for r in runs]
+        bias = [float(np.mean(r.calibration_bias[-last_evals:])) for r in runs]
         per_env[env] += list(zip(returns, w1))
         rows.append({"env": env, "algo": algo, "n_quantiles": n, "seeds": len(runs),
                      "return_mean": mean_std(returns)[0], "return_std": mean_std(returns)[1],
-                     "w1_mean": mean_std(w1)[0], "w1_std": mean_std(w1)[1]})
+                     "w1_mean": mean_std(w1)[0], "w1_std": mean_std(w1)[1],
+                     "mean_error_mean": mean_std(bias)[0], "mean_error_std": mean_std(bias)[1]})
     correlations = {env: (spearman(*zip(*pairs)), len(pairs)) for env, pairs in per_env.items() if len(pairs) >= 3}
     return rows, correlations
 
@@ -490,16 +494,18 @@ def calibration_markdown(rows: list, correlations: dict, last_evals: int) -> str
              f"Per run: return = the mean of its last {last_evals} evaluation returns, W1 = the mean of its last "
              f"{last_evals} calibration W1s (each at another s0); mean ± std over seeds. rho: Spearman's rank "
              "correlation of the two over every run of the environment (negative: the better calibrated "
-             "runs, lower W1, return more).", ""]
+             "runs, lower W1, return more). Mean error: predicted Q minus the rollouts' mean return, averaged "
+             "the same way; W1 >= |mean error|, and what W1 has beyond it is the shape's share.", ""]
     for env in sorted({row["env"] for row in rows}):
         rho = correlations.get(env)
         lines += [f"## {env}", ""]
         if rho:
             lines += [f"rho = {rho[0]:.2f} over {rho[1]} runs", ""]
-        lines += ["| algorithm | N | seeds | return | calibration W1 |", "|---|---:|---:|---:|---:|"]
+        lines += ["| algorithm | N | seeds | return | calibration W1 | mean error |", "|---|---:|---:|---:|---:|---:|"]
         for row in [r for r in rows if r["env"] == env]:
             lines.append(f"| {row['algo']} | {row['n_quantiles']} | {row['seeds']} | "
-                         f"{pm(row['return_mean'], row['return_std'])} | {pm(row['w1_mean'], row['w1_std'])} |")
+                         f"{pm(row['return_mean'], row['return_std'])} | {pm(row['w1_mean'], row['w1_std'])} | "
+                         f"{pm(row['mean_error_mean'], row['mean_error_std'])} |")
         lines.append("")
     return "\n".join(lines)
 

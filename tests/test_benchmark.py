@@ -539,7 +539,7 @@ def test_plot_draws_calibration_when_the_runs_have_it(plot_module, tmp_path):
     for seed in (1, 2):
         write_fake_run(tmp_path / f"s{seed}", {**base, "seed": seed}, [-1000.0, -500.0, -200.0])
         rows = ["step,w1,mean_error,predicted_q,return_mean,return_std,episodes"]
-        rows += [f"{(i + 1) * 100},{w1},0,0,0,0,10" for i, w1 in enumerate([300.0, 100.0 * seed, 20.0 * seed])]
+        rows += [f"{(i + 1) * 100},{w1},{-w1 / 2},0,0,0,10" for i, w1 in enumerate([300.0, 100.0 * seed, 20.0 * seed])]
         (tmp_path / f"s{seed}" / "calibration.csv").write_text("\n".join(rows) + "\n")
     runs = plot_module.load_runs(tmp_path)
     assert [run.calibration_w1.tolist() for run in runs] == [[300.0, 100.0, 20.0], [300.0, 200.0, 40.0]]
@@ -550,6 +550,7 @@ def test_plot_draws_calibration_when_the_runs_have_it(plot_module, tmp_path):
     row, = csv.DictReader(open(tmp_path / "plots" / "calibration.csv"))
     assert float(row["return_mean"]) == pytest.approx(-1700 / 3, rel=1e-5)
     assert float(row["w1_mean"]) == pytest.approx(160.0) and float(row["w1_std"]) == pytest.approx(20.0)
+    assert float(row["mean_error_mean"]) == pytest.approx(-80.0)
     (tmp_path / "s1" / "calibration.csv").unlink()  # a group where a seed lacks it: no calibration figure
     for png in (tmp_path / "plots").glob("*calibration*.png"):
         png.unlink()
