@@ -392,11 +392,7 @@ def settings_figures(groups: dict, out: Path, written: list, plt):
             ax = axes[0, 1]
             for i, name in enumerate(names):
                 draw_calibration(ax, settings[name], name or "default", f"C{i % 10}")
-            ax.set_title("calibration W1 of the critic's Z(s0, a0) to its rollouts", fontsize=10)
-            ax.set_xlabel("environment steps")
-            ax.set_ylabel("W1 (return units)")
-            ax.grid(alpha=0.3)
-            ax.legend(fontsize=8)
+            finish_calibration_axes(ax, "calibration W1 of the critic's Z(s0, a0) to its rollouts", 8)
         save(fig, out / f"{env}__{algo}__N{n}__settings.png", written)
         plt.close(fig)
 
@@ -410,6 +406,14 @@ def draw_calibration(ax, runs: list, label: str, color):
                     alpha=0.15, linewidth=0)
 
 
+def finish_calibration_axes(ax, title: str, legend_size: int):
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("W1 (return units)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=legend_size)
+
+
 def calibration_figures(groups: dict, env: str, algos: list, ns: list, out: Path, written: list, plt, last_evals: int):
     """With calibration.csv in the runs: the calibration W1 over training per algorithm and N (mean
     over seeds, band one std), and each run's final return against its final calibration W1."""
@@ -419,11 +423,7 @@ def calibration_figures(groups: dict, env: str, algos: list, ns: list, out: Path
     fig, ax = plt.subplots(figsize=(7, 4.3))
     for i, (algo, n) in enumerate(keys):
         draw_calibration(ax, groups[env, algo, n], f"{algo} N = {n}", f"C{i % 10}")
-    ax.set_title(f"{env}: calibration W1 of the critic's Z(s0, a0) to its rollouts\n(mean over seeds, band: one std)", fontsize=10)
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("W1 (return units)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    finish_calibration_axes(ax, f"{env}: calibration W1 of the critic's Z(s0, a0) to its rollouts\n(mean over seeds, band: one std)", 7)
     save(fig, out / f"{env}__calibration_w1.png", written)
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(6, 4.3))
