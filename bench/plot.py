@@ -416,7 +416,8 @@ def finish_calibration_axes(ax, title: str, legend_size: int):
 
 def calibration_figures(groups: dict, env: str, algos: list, ns: list, out: Path, written: list, plt, last_evals: int):
     """With calibration.csv in the runs: the calibration W1 over training per algorithm and N (mean
-    over seeds, band one std), and each run's final return against its final calibration W1."""
+    over seeds, band one std), and each run's return against its calibration W1 (the means of its
+    last `last_evals` evaluations)."""
     keys = [(algo, n) for algo in algos for n in ns if (env, algo, n) in groups and calibrated(groups[env, algo, n])]
     if not keys:
         return
