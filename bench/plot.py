@@ -407,9 +407,12 @@ def draw_calibration(ax, runs: list, label: str, color):
 
 
 def finish_calibration_axes(ax, title: str, legend_size: int):
+    # a log axis: W1 falls by orders of magnitude as the critic catches up with the returns
+    positive = all(np.min(line.get_ydata()) > 0 for line in ax.get_lines())
+    ax.set_yscale("log" if positive else "linear")
     ax.set_title(title, fontsize=10)
     ax.set_xlabel("environment steps")
-    ax.set_ylabel("W1 (return units)")
+    ax.set_ylabel("W1 (return units" + (", log scale)" if positive else ")"))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=legend_size)
 
@@ -432,7 +435,7 @@ def calibration_figures(groups: dict, env: str, algos: list, ns: list, out: Path
         runs = groups[env, algo, n]
         ax.scatter([calibration_score(r, last_evals) for r in runs], [final_score(r, last_evals) for r in runs],
                    color=f"C{i % 10}", label=f"{algo} N = {n}", s=18)
-    ax.set_title(f"{env}: return against calibration W1, one dot per run\n(each the mean of the run's last "
+    ax.set_title(f"{env}: return against calibration W1\n(one dot per run, each the mean of its last "
                  f"{last_evals} evaluations)", fontsize=10)
     ax.set_xlabel("calibration W1")
     ax.set_ylabel("evaluation return")
