@@ -654,9 +654,12 @@ def rliable_outputs(groups: dict, out: Path, reps: int, last_evals: int) -> list
 
         # probability of improvement between the fraction strategies
         pairs = list(strategy_pairs(scores))
-        estimates = improvement_estimates({name: xy for _, _, name, xy in pairs}, reps) if pairs else {}
+        estimates = {}  # (N, 'x,y') -> (point, low, high): one pair's name recurs at every N
+        for n in sorted({n for _, n, _, _ in pairs}):
+            at_n = improvement_estimates({name: xy for _, m, name, xy in pairs if m == n}, reps)
+            estimates.update({(n, name): value for name, value in at_n.items()})
         for base, n, name, (x, y) in pairs:
-            point, low, high = estimates[name]
+            point, low, high = estimates[n, name]
             poi_rows.append({"env": env, "base": base, "n_quantiles": n, "x": name.split(",")[0],
                              "y": name.split(",")[1], "seeds_x": x.shape[0], "seeds_y": y.shape[0],
                              "p_x_better": point, "ci_low": low, "ci_high": high})
@@ -665,7 +668,7 @@ def rliable_outputs(groups: dict, out: Path, reps: int, last_evals: int) -> list
                 names = [name for b, m, name, _ in pairs if b == base and m == n]
                 fig, ax = plt.subplots(figsize=(6, 0.6 * len(names) + 2.0))
                 plot_utils.plot_probability_of_improvement(
-                    {k: estimates[k][0] for k in names}, {k: np.array(estimates[k][1:]) for k in names}, ax=ax)
+                    {k: estimates[n, k][0] for k in names}, {k: np.array(estimates[n, k][1:]) for k in names}, ax=ax)
                 ax.set_xlim(-0.02, 1.02)  # an interval [1, 1] would sit on the frame
                 fig.suptitle(f"{env}, {BASES[base]}, N = {n}: P(X > Y), bootstrap 95% CI", fontsize=10)
                 save(fig, out / f"{env}__{base}__N{n}__probability_of_improvement.png", written)

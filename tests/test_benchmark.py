@@ -602,3 +602,17 @@ def test_spearman_rank_correlation(plot_module):
     assert plot_module.spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
     # ranks (0 1 2 3) against (0 2 1 3): 1 - 6 * 2 / (4 * 15) = 0.8
     assert plot_module.spearman([0.1, 0.2, 0.3, 0.4], [5, 7, 6, 100]) == pytest.approx(0.8)
+
+
+def test_probability_of_improvement_is_computed_per_n(plot_module, tmp_path):
+    # the same pair at two N: at N = 7 fqf dominates qr, at N = 51 qr dominates fqf; each N its own
+    # answer (one dict keyed by the pair's name alone once gave both rows the last N's)
+    for n, qr, fqf in [(7, -500.0, -100.0), (51, -100.0, -500.0)]:
+        for algo, level in [("sac_qr", qr), ("sac_fqf", fqf)]:
+            for seed in (1, 2, 3):
+                write_fake_run(tmp_path / f"{algo}_{n}_{seed}", {"env": "Pendulum-v1", "algo": algo, "n_quantiles": n,
+                                                                  "seed": seed}, [-1000.0, level + seed])
+    assert plot_module.main([str(tmp_path), "--bootstrap-reps", "50"]) == 0
+    rows = {int(row["n_quantiles"]): float(row["p_x_better"])
+            for row in csv.DictReader(open(tmp_path / "plots" / "rliable" / "probability_of_improvement.csv"))}
+    assert rows == {7: 0.0, 51: 1.0}
