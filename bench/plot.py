@@ -31,7 +31,8 @@ and writes into FIGDIR (default the first DIR/plots/):
     per base algorithm and N, with its 95% interval;
   - across environments (files named all_envs__*): each score min-max normalised per environment,
     0 the mean first evaluation of all the environment's runs (the untrained actor), 1 the best
-    evaluation of any run in it; an algorithm and N enter with the seeds it has in every environment;
+    evaluation of any run in it (the settings of one environment share its scale: all their runs
+    set 0 and 1); an algorithm and N enter with the seeds it has in every environment;
 - with calibration.csv in the runs (the scripts' --calibration-episodes): <env>__calibration_w1.png,
   the critic's calibration W1 over training per algorithm and N (mean over seeds, band one std, on
   the steps every seed has), and <env>__return_vs_calibration.png, each run's return against its
@@ -524,7 +525,10 @@ def score_matrices(groups: dict, last_evals: int) -> dict:
     envs = sorted(per_env)
     normalisers = {}
     for env in envs:
-        runs = [run for (e, _, _), rs in groups.items() if e == env for run in rs]
+        # settings of one environment (noise, forced fractions, risk) share its scale: normalised each
+        # by its own best, a setting where nothing learns would look as good as the default
+        base_env = next(rs[0].env for (e, _, _), rs in groups.items() if e == env)
+        runs = [run for rs in groups.values() for run in rs if run.env == base_env]
         low = float(np.mean([run.returns[0] for run in runs]))
         high = float(max(run.returns.max() for run in runs))
         normalisers[env] = (low, high if high > low else low + 1.0)

@@ -616,3 +616,16 @@ def test_probability_of_improvement_is_computed_per_n(plot_module, tmp_path):
     rows = {int(row["n_quantiles"]): float(row["p_x_better"])
             for row in csv.DictReader(open(tmp_path / "plots" / "rliable" / "probability_of_improvement.csv"))}
     assert rows == {7: 0.0, 51: 1.0}
+
+
+def test_settings_of_one_environment_share_its_normaliser(plot_module, tmp_path):
+    # a forced-fraction setting where nothing learns must not score 1 on its own scale
+    base = {"env": "Pendulum-v1", "algo": "sac_iqn", "n_quantiles": 7, "seed": 1}
+    write_fake_run(tmp_path / "uniform", base, [-1000.0, -100.0])
+    write_fake_run(tmp_path / "clustered", {**base, "tau_sampling": "clustered:3"}, [-1000.0, -900.0])
+    runs = [run for run in plot_module.load_runs(tmp_path)]
+    groups = {(run.task, run.algo, run.n_quantiles): [run] for run in runs}
+    scores, normalisers = plot_module.score_matrices(groups, last_evals=1)
+    assert normalisers == {"Pendulum-v1": (-1000.0, -100.0), "Pendulum-v1__tau-clustered3": (-1000.0, -100.0)}
+    # one "environment" column each: 1 for the default setting, (−900 + 1000) / 900 for the clustered one
+    assert scores[plot_module.ALL_ENVS]["sac_iqn", 7] == pytest.approx(np.array([[1.0, 100 / 900]]))
