@@ -50,12 +50,10 @@ def setting_name(config: dict) -> str:
     return risk if risk == "neutral" else f"{risk} {config['risk_param']:g}"
 
 
-def risky_share(evaluate, run_dir: Path) -> float:
-    """x of the run's final deterministic action at the task's constant observation [1.0]."""
+def risky_share(script, model: dict) -> float:
+    """x of the model's final deterministic action at the task's constant observation [1.0]."""
     import torch
 
-    model = evaluate.load_model(run_dir / "model.pt")
-    script = evaluate.load_script(model["algo"])
     actor = script.Actor(model["obs_dim"], model["act_dim"], model["hidden_dim"])
     actor.load_state_dict(model["actor"])
     with torch.no_grad():
@@ -66,11 +64,10 @@ def risky_share(evaluate, run_dir: Path) -> float:
 def pre_tanh(x: float) -> float:
     """u with tanh(u) = 2x - 1, the actor's output before its tanh: at |u| = 4, tanh' = 1 - tanh^2 is
     1.3e-3, so the actor's gradient through it is about a thousandth of the critic's dQ/da."""
-    a = min(max(2.0 * x - 1.0, -1.0 + 1e-7), 1.0 - 1e-7)
-    return 0.5 * math.log((1.0 + a) / (1.0 - a))
+    return math.atanh(min(max(2.0 * x - 1.0, -1.0 + 1e-7), 1.0 - 1e-7))
 
 
-def critic_risk_values(evaluate, run_dir: Path, config: dict) -> tuple:
+def critic_risk_values(script, model: dict, config: dict) -> tuple:
     """(Q_beta(safe), Q_beta(risky)): the final critic's distorted value of x = 0 and x = 1, the value the
     actor's objective follows (TD3: critic 1; SAC: the lower of the critics), read with each script's
     own functions (QR: its staircase weights; IQN: its quantiles at beta of a 1000-point grid; FQF: at
@@ -78,8 +75,6 @@ def critic_risk_values(evaluate, run_dir: Path, config: dict) -> tuple:
     first, the critic knew and the actor did not move."""
     import torch
 
-    model = evaluate.load_model(run_dir / "model.pt")
-    script = evaluate.load_script(model["algo"])
     risk, eta = config.get("risk", "neutral"), config.get("risk_param")
     obs, actions = torch.ones(2, model["obs_dim"]), torch.tensor([[-1.0], [1.0]])  # x = 0, x = 1
     base, _, strategy = model["algo"].partition("_")
@@ -119,8 +114,10 @@ def collect(root: Path, algos=None) -> list:
             continue
         if algos and config["algo"] not in algos:
             continue
-        x = risky_share(evaluate, run_dir)
-        q_safe, q_risky = critic_risk_values(evaluate, run_dir, config)
+        model = evaluate.load_model(run_dir / "model.pt")
+        script = evaluate.load_script(model["algo"])  # the Actor and critic of the script that trained it
+        x = risky_share(script, model)
+        q_safe, q_risky = critic_risk_values(script, model, config)
         rows.append({"setting": setting_name(config), "algo": config["algo"], "seed": int(config["seed"]),
                      "n_quantiles": int(config["n_quantiles"]), "risky_share": round(x, 4),
                      "mean_return": round(1 + 0.5 * x, 4), "lower_tail_10": round(1 - 4 * x, 4),

@@ -589,7 +589,7 @@ def test_plot_of_several_sweep_folders_draws_their_settings_together(plot_module
     assert not list((tmp_path / "beta" / "plots").glob("*settings*"))
 
 
-def test_plot_of_one_run_in_two_folders_is_an_error(plot_module, tmp_path, capsys):
+def test_plot_of_one_run_in_two_folders_is_an_error(plot_module, tmp_path):
     for sweep in ("a", "b"):
         write_fake_run(tmp_path / sweep / "Pendulum-v1__sac_qr__N7__s1",
                        {"env": "Pendulum-v1", "algo": "sac_qr", "n_quantiles": 7, "seed": 1}, [0.0, 1.0])
@@ -623,8 +623,7 @@ def test_settings_of_one_environment_share_its_normaliser(plot_module, tmp_path)
     base = {"env": "Pendulum-v1", "algo": "sac_iqn", "n_quantiles": 7, "seed": 1}
     write_fake_run(tmp_path / "uniform", base, [-1000.0, -100.0])
     write_fake_run(tmp_path / "clustered", {**base, "tau_sampling": "clustered:3"}, [-1000.0, -900.0])
-    runs = [run for run in plot_module.load_runs(tmp_path)]
-    groups = {(run.task, run.algo, run.n_quantiles): [run] for run in runs}
+    groups = {(run.task, run.algo, run.n_quantiles): [run] for run in plot_module.load_runs(tmp_path)}
     scores, normalisers = plot_module.score_matrices(groups, last_evals=1)
     assert normalisers == {"Pendulum-v1": (-1000.0, -100.0), "Pendulum-v1__tau-clustered3": (-1000.0, -100.0)}
     # one "environment" column each: 1 for the default setting, (−900 + 1000) / 900 for the clustered one
