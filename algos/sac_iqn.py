@@ -88,7 +88,6 @@ from typing import Literal, Optional
 import gymnasium as gym
 import numpy as np
 import torch
-import torch._inductor.config
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
@@ -858,6 +857,8 @@ def maybe_compile(fn, enabled: bool, cuda_graphs: bool = False):
     launch) when cuda_graphs; should compiling fail (no C++ compiler, say), fn itself, with a warning."""
     if not enabled:
         return fn
+    import torch._inductor.config  # here, not at the top: --help and a bad flag need no compiler (1-2 s)
+
     # on the CPU inductor's exp-based tanh runs 2x its default one (213 against 430 us for 2 x 256 x 256
     # floats on this project's AVX2 machine), within 2e-7 of torch.tanh; it changes no GPU code
     torch._inductor.config.cpp.use_decompose_tanh = True
@@ -1134,7 +1135,8 @@ def train(args: Args) -> dict:
     # The loss's pairwise (C, B, N, M) terms are compiled on their own and called from the update as
     # one opaque op: inlined into its graph, inductor fused the target's computation into their loop
     # (td3_iqn at N = 100: 17 against 45 steps/s).
-    huber_terms = torch.compiler.disable(maybe_compile(quantile_huber_terms, args.compile), recursive=False)
+    huber_terms = (torch.compiler.disable(maybe_compile(quantile_huber_terms, True), recursive=False)
+                   if args.compile else quantile_huber_terms)
     critic_params, target_params = list(critic.parameters()), list(critic_target.parameters())
     frozen_critic = frozen_view(critic)
 

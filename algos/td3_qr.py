@@ -60,7 +60,6 @@ from typing import Optional
 import gymnasium as gym
 import numpy as np
 import torch
-import torch._inductor.config
 import torch.nn as nn
 import tyro
 from torch.utils.tensorboard import SummaryWriter
@@ -295,8 +294,6 @@ def distortion_inverse(u: torch.Tensor, risk: str, eta: float) -> torch.Tensor:
     return cpw_inverse(u, eta)
 
 
-# compiled, the 48 halvings unroll into a graph that takes minutes to compile: eager (a graph break)
-@torch.compiler.disable
 def cpw_inverse(u: torch.Tensor, eta: float) -> torch.Tensor:
     """G(u) for cpw: the t in [0, 1] with beta(t) = u, by bisection (beta is increasing), in float64."""
     target = u.double()
@@ -720,6 +717,8 @@ def maybe_compile(fn, enabled: bool, cuda_graphs: bool = False):
     launch) when cuda_graphs; should compiling fail (no C++ compiler, say), fn itself, with a warning."""
     if not enabled:
         return fn
+    import torch._inductor.config  # here, not at the top: --help and a bad flag need no compiler (1-2 s)
+
     # on the CPU inductor's exp-based tanh runs 2x its default one (213 against 430 us for 2 x 256 x 256
     # floats on this project's AVX2 machine), within 2e-7 of torch.tanh; it changes no GPU code
     torch._inductor.config.cpp.use_decompose_tanh = True
@@ -976,7 +975,8 @@ def train(args: Args) -> dict:
     # The loss's pairwise (C, B, N, M) terms are compiled on their own and called from the update as
     # one opaque op: inlined into its graph, inductor fused the target's computation into their loop
     # (td3_iqn at N = 100: 17 against 45 steps/s).
-    huber_terms = torch.compiler.disable(maybe_compile(quantile_huber_terms, args.compile), recursive=False)
+    huber_terms = (torch.compiler.disable(maybe_compile(quantile_huber_terms, True), recursive=False)
+                   if args.compile else quantile_huber_terms)
     online_params = list(critic.parameters()) + list(actor.parameters())
     target_params = list(critic_target.parameters()) + list(actor_target.parameters())
     first_critic = frozen_view(critic, members=1)

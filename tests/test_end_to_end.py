@@ -107,8 +107,11 @@ def test_model_loads_and_acts(e2e_run):
     torch.testing.assert_close(batch[0], one)  # deterministic
 
 
-def test_same_seed_same_run(e2e_run, run_script, read_eval_csv, tmp_path):
-    # a second run with the same flags, seed included, evaluates and learns exactly the same
+def test_same_seed_same_run(algo, e2e_runs, run_script, read_eval_csv, tmp_path):
+    # a second run with the same flags, seed included, evaluates and learns exactly the same. On Hopper
+    # only (the shorter run: random steps, updates, episodes ended by falls, evaluations): a rerun
+    # costs as much as the run, and what it checks, the script's seeding, is the same on every task
+    e2e_run = e2e_runs(algo, "HopperBulletEnv-v0")
     proc = run_script(e2e_run.name, **dict(e2e_run.args, output_dir=str(tmp_path)))
     assert proc.returncode == 0, proc.stderr
     rows = [read_eval_csv(d / "eval.csv")[1] for d in [e2e_run.run_dir, tmp_path / "fixed"]]
