@@ -213,7 +213,7 @@ def main(argv=None) -> int:
     returns = [total for total, _ in results]
     mean = sum(returns) / len(returns)
     std = math.sqrt(sum((r - mean) ** 2 for r in returns) / len(returns))  # ddof=0, as eval.csv's np.std
-    print(f"{algo} on {env_id}, seed {seed}: mean return over {len(returns)} episodes {mean:.4f} +- {std:.4f}")
+    print(f"{algo} on {env_id}, seed {seed}: mean return over {len(returns)} episode{'s' if len(returns) != 1 else ''} {mean:.4f} +- {std:.4f}")
     if video_dir is not None:
         print(f"videos in {video_dir}")
     return 0

@@ -12,7 +12,7 @@ from tests.conftest import ALGOS, tiny_for
 
 # One evaluation, at the last step: evaluate.py's default seed then replays exactly those episodes.
 ONE_EVAL = dict(total_timesteps=300, learning_starts=100, eval_freq=300, eval_episodes=2)
-SUMMARY = re.compile(r"mean return over (\d+) episodes (\S+) \+- (\S+)")
+SUMMARY = re.compile(r"mean return over (\d+) episodes? (\S+) \+- (\S+)")
 EPISODE = re.compile(r"^episode (\d+): return (\S+), length (\d+)$", re.M)
 
 
