@@ -28,9 +28,10 @@ Choices the paper leaves open, and ours (one line of why each):
   for the whole batch, this project's first version) stay for comparison.
 - Forced fractions (--tau-sampling, default uniform): only the fractions the critic is trained at;
   the target's stay U(0, 1), so that the target keeps describing the whole return distribution and
-  only the fit is forced (--tau-sampling-target forces them too), and the actor's stay U(0, 1), so
-  that its objective stays Q (a distorted objective is --risk's). Away from uniform, the pool of
-  --fraction-sampling pool is P iid draws from the distribution (not stratified).
+  only the fit is forced (--tau-sampling-target forces them too: the same clustered:K, the same K
+  points), and the actor's stay U(0, 1), so that its objective stays Q (a distorted objective is
+  --risk's). Away from uniform, the pool of --fraction-sampling pool is P iid draws from the
+  distribution (not stratified).
 - Both critics see the same fractions in each row: their atoms are compared like for like.
 - Sampled fractions are clamped into [eps, 1 - eps] (eps = 2^-23): torch.rand can return exactly 0.
 - Merge: the features psi(s, a) (the second hidden layer's output, width E) times the fraction
@@ -1086,7 +1087,8 @@ def train(args: Args) -> dict:
 
     # --tau-sampling's distributions of the training and the target fractions (None: uniform)
     train_sampler = fraction_sampler(args.tau_sampling, args.seed, device)
-    target_sampler = fraction_sampler(args.tau_sampling_target, args.seed + 1, device)
+    # the same seed: clustered:K for both reads the target at the K points the critic is trained at
+    target_sampler = fraction_sampler(args.tau_sampling_target, args.seed, device)
 
     def fractions(n, sampler=None):  # (taus, index) of a fresh draw for one critic pass over a batch (--fraction-sampling)
         return draw_fractions(args.fraction_sampling, args.batch_size, n, args.fraction_pool, device, sampler)

@@ -121,3 +121,29 @@ def test_training_draws_its_fractions_from_the_sampler(iqn, tmp_path, monkeypatc
     with open(f"{result['run_dir']}/config.json") as f:
         config = json.load(f)
     assert config["tau_sampling"] == "beta:0.3,0.3" and config["tau_sampling_target"] == "uniform"
+
+
+def test_forced_target_is_read_at_the_training_clusters(iqn, tmp_path, monkeypatch):
+    """clustered:3 for both the training and the target fractions: the same 3 points (the centres come
+    from --seed), so that the critic is read where it is trained."""
+    draws = []
+    real = iqn.fraction_sampler
+
+    def recording(text, seed, device=None):
+        sampler = real(text, seed, device)
+        if sampler is None:
+            return None
+        mine = []
+        draws.append(mine)
+        return lambda shape: mine.append(sampler(shape)) or mine[-1]
+
+    monkeypatch.setattr(iqn, "fraction_sampler", recording)
+    name = iqn.__name__.removeprefix("algos_")
+    iqn.train(iqn.Args(**dict(tiny_for(name), env="Pendulum-v1", total_timesteps=60, eval_freq=60, learning_starts=50,
+                              output_dir=str(tmp_path), tau_sampling="clustered:3", tau_sampling_target="clustered:3")))
+    train_taus, target_taus = (torch.cat([t.flatten() for t in mine]) for mine in draws)
+    # each draw is a centre plus a jitter of at most CLUSTER_JITTER: with the same centres every
+    # fraction of one lies within two jitters of some fraction of the other, both ways
+    distance = (target_taus[:, None] - train_taus[None, :]).abs()
+    assert distance.min(dim=1).values.max() <= 2 * iqn.CLUSTER_JITTER + 1e-6
+    assert distance.min(dim=0).values.max() <= 2 * iqn.CLUSTER_JITTER + 1e-6
