@@ -517,7 +517,8 @@ def calibration_markdown(rows: list, correlations: dict, last_evals: int) -> str
 
 def score_matrices(groups: dict, last_evals: int) -> dict:
     """{env: {(algo, N): scores (seeds, 1)}} per environment, and under ALL_ENVS {(algo, N): normalised
-    scores (seeds, envs)} when two or more environments are there, with the normaliser per env."""
+    scores (seeds, envs)} when two or more environments are there (settings of one environment alone
+    are not averaged as if they were tasks), with the normaliser per env."""
     per_env = defaultdict(dict)
     for (env, algo, n), runs in groups.items():
         per_env[env][algo, n] = np.array([[final_score(run, last_evals)] for run in runs])
@@ -533,7 +534,7 @@ def score_matrices(groups: dict, last_evals: int) -> dict:
         high = float(max(run.returns.max() for run in runs))
         normalisers[env] = (low, high if high > low else low + 1.0)
     result = {env: per_env[env] for env in envs}
-    if len(envs) >= 2:
+    if len({rs[0].env for rs in groups.values()}) >= 2:
         across = {}
         for key in sorted({k for env in envs for k in per_env[env]}, key=lambda k: (algo_order(k[0]), k[1])):
             if not all(key in per_env[env] for env in envs):

@@ -626,5 +626,10 @@ def test_settings_of_one_environment_share_its_normaliser(plot_module, tmp_path)
     groups = {(run.task, run.algo, run.n_quantiles): [run] for run in plot_module.load_runs(tmp_path)}
     scores, normalisers = plot_module.score_matrices(groups, last_evals=1)
     assert normalisers == {"Pendulum-v1": (-1000.0, -100.0), "Pendulum-v1__tau-clustered3": (-1000.0, -100.0)}
-    # one "environment" column each: 1 for the default setting, (−900 + 1000) / 900 for the clustered one
-    assert scores[plot_module.ALL_ENVS]["sac_iqn", 7] == pytest.approx(np.array([[1.0, 100 / 900]]))
+    assert plot_module.ALL_ENVS not in scores  # one environment: its settings are not tasks to average over
+    # with a second environment, one column each (in name order): (-50 + 100) / 100 for the other
+    # environment, 1 for the default setting, (-900 + 1000) / 900 for the clustered one
+    write_fake_run(tmp_path / "other", {**base, "env": "Other-v0"}, [-100.0, 0.0, -50.0])
+    groups = {(run.task, run.algo, run.n_quantiles): [run] for run in plot_module.load_runs(tmp_path)}
+    scores, _ = plot_module.score_matrices(groups, last_evals=1)
+    assert scores[plot_module.ALL_ENVS]["sac_iqn", 7] == pytest.approx(np.array([[0.5, 1.0, 100 / 900]]))
