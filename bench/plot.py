@@ -56,7 +56,6 @@ import json
 import os
 import re
 import sys
-import warnings
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -451,8 +450,6 @@ def calibration_figures(groups: dict, env: str, algos: list, ns: list, out: Path
 # ---------------------------------------------------------------------------------------------
 
 ALL_ENVS = "all_envs"  # the file prefix and table label of the aggregate across environments
-# rliable hands arch a RandomState, which arch 7 accepts with a FutureWarning per interval
-warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
 
 
 def final_score(run: RunResult, last_evals: int) -> float:
@@ -562,30 +559,44 @@ def label(key) -> str:
 
 def iqm_estimates(scores: dict, reps: int, seed: int = 0):
     """rliable's IQM and its stratified bootstrap 95% CI per entry of {key: (runs, tasks)}:
-    {key: (iqm, low, high)}."""
-    from rliable import library as rly, metrics
+    {key: (iqm, low, high)}, each entry resampled from its own seeded stream (bootstrap_each)."""
+    from rliable import metrics
 
-    point, interval = rly.get_interval_estimates(
-        scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps=reps,
-        random_state=np.random.RandomState(seed))
+    point, interval = bootstrap_each(scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps, seed)
     return {k: (float(point[k][0]), float(interval[k][0, 0]), float(interval[k][1, 0])) for k in scores}
+
+
+def bootstrap_each(entries: dict, statistic, reps: int, seed: int):
+    """rliable's get_interval_estimates, entry by entry, each from NumPy's global generator seeded with
+    `seed`: rliable's StratifiedBootstrap draws its resamples from np.random whatever random_state
+    says (rliable 1.2.0), so unseeded the intervals changed from one --plot to the next, and from one
+    shared stream an entry's interval would depend on the entries before it. The global state is
+    restored afterwards."""
+    from rliable import library as rly
+
+    point, interval = {}, {}
+    state = np.random.get_state()
+    try:
+        for key, value in entries.items():
+            np.random.seed(seed)
+            p, i = rly.get_interval_estimates({key: value}, statistic, reps=reps)
+            point[key], interval[key] = p[key], i[key]
+    finally:
+        np.random.set_state(state)
+    return point, interval
 
 
 def improvement_estimates(pairs: dict, reps: int, seed: int = 0):
     """rliable's probability of improvement P(X > Y) with its 95% CI per {name: (scores_x, scores_y)}."""
-    from rliable import library as rly, metrics
+    from rliable import metrics
 
-    point, interval = rly.get_interval_estimates(pairs, metrics.probability_of_improvement, reps=reps,
-                                                 random_state=np.random.RandomState(seed))
+    point, interval = bootstrap_each(pairs, metrics.probability_of_improvement, reps, seed)
     return {k: (float(point[k]), *map(float, np.ravel(interval[k]))) for k in pairs}
 
 
 def profile_estimates(scores: dict, taus: np.ndarray, reps: int, seed: int = 0):
     """rliable's performance profile (fraction of runs above each tau) with bootstrap 95% bands."""
-    from rliable import library as rly
-
-    return rly.get_interval_estimates(scores, lambda x: score_distribution(x, taus), reps=reps,
-                                      random_state=np.random.RandomState(seed))
+    return bootstrap_each(scores, lambda x: score_distribution(x, taus), reps, seed)
 
 
 def score_distribution(scores: np.ndarray, taus: np.ndarray) -> np.ndarray:

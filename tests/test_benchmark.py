@@ -481,6 +481,20 @@ def test_a_dominating_strategy_has_probability_of_improvement_near_1(plot_module
     assert low < 0.5 < high
 
 
+def test_intervals_are_seeded_entry_by_entry(plot_module):
+    # the same data, the same interval, whatever NumPy's global generator did before (rliable draws
+    # from it: unseeded, every --plot gave other intervals), and whatever other entries are there
+    # (adding a run folder of another algorithm or environment leaves this one's interval as it was)
+    rng = np.random.default_rng(5)
+    a, b = rng.normal(size=(5, 1)), rng.normal(size=(5, 1))
+    alone = plot_module.iqm_estimates({"a": a}, reps=200)
+    np.random.rand(7)
+    assert plot_module.iqm_estimates({"a": a}, reps=200) == alone
+    assert plot_module.iqm_estimates({"b": b, "a": a}, reps=200)["a"] == alone["a"]
+    pair = plot_module.improvement_estimates({"a,b": (a, b)}, reps=200)
+    assert plot_module.improvement_estimates({"b,a": (b, a), "a,b": (a, b)}, reps=200)["a,b"] == pair["a,b"]
+
+
 def test_profile_function_is_rliables(plot_module):
     from rliable import library as rly
 
