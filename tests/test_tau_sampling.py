@@ -93,55 +93,53 @@ def test_bad_tau_sampling(iqn, text):
         assert "--" + flag.replace("_", "-") in str(error.value)
 
 
-def test_training_draws_its_fractions_from_the_sampler(iqn, tmp_path, monkeypatch):
-    """The critic's training fractions come from --tau-sampling's sampler, the target's and the actor's
-    stay uniform; config.json and the run name say so."""
-    calls = {}
+@pytest.fixture
+def sampler_draws(iqn, monkeypatch):
+    """[(text, [fractions of each draw])], one entry per non-uniform sampler the run makes, in the
+    order it makes them (training, then target): iqn.fraction_sampler, recording."""
+    made = []
     real = iqn.fraction_sampler
 
     def recording(text, seed, device=None):
         sampler = real(text, seed, device)
         if sampler is None:
             return None
+        draws = []
+        made.append((text, draws))
 
         def draw(shape):
-            calls[text] = calls.get(text, 0) + 1
-            return sampler(shape)
+            draws.append(sampler(shape))
+            return draws[-1]
 
         return draw
 
     monkeypatch.setattr(iqn, "fraction_sampler", recording)
+    return made
+
+
+def test_training_draws_its_fractions_from_the_sampler(iqn, sampler_draws, tmp_path):
+    """The critic's training fractions come from --tau-sampling's sampler, the target's and the actor's
+    stay uniform; config.json and the run name say so."""
     name = iqn.__name__.removeprefix("algos_")
     args = iqn.Args(**dict(tiny_for(name), env="Pendulum-v1", total_timesteps=80, eval_freq=80, learning_starts=50,
                            output_dir=str(tmp_path), tau_sampling="beta:0.3,0.3"))
     result = iqn.train(args)
     updates = 80 - 50
-    assert calls == {"beta:0.3,0.3": updates}  # once per critic update: the training fractions only
+    # once per critic update: the training fractions only
+    assert [(text, len(draws)) for text, draws in sampler_draws] == [("beta:0.3,0.3", updates)]
     assert "__tau-beta0.3,0.3__" in result["run_dir"]
     with open(f"{result['run_dir']}/config.json") as f:
         config = json.load(f)
     assert config["tau_sampling"] == "beta:0.3,0.3" and config["tau_sampling_target"] == "uniform"
 
 
-def test_forced_target_is_read_at_the_training_clusters(iqn, tmp_path, monkeypatch):
+def test_forced_target_is_read_at_the_training_clusters(iqn, sampler_draws, tmp_path):
     """clustered:3 for both the training and the target fractions: the same 3 points (the centres come
     from --seed), so that the critic is read where it is trained."""
-    draws = []
-    real = iqn.fraction_sampler
-
-    def recording(text, seed, device=None):
-        sampler = real(text, seed, device)
-        if sampler is None:
-            return None
-        mine = []
-        draws.append(mine)
-        return lambda shape: mine.append(sampler(shape)) or mine[-1]
-
-    monkeypatch.setattr(iqn, "fraction_sampler", recording)
     name = iqn.__name__.removeprefix("algos_")
     iqn.train(iqn.Args(**dict(tiny_for(name), env="Pendulum-v1", total_timesteps=60, eval_freq=60, learning_starts=50,
                               output_dir=str(tmp_path), tau_sampling="clustered:3", tau_sampling_target="clustered:3")))
-    train_taus, target_taus = (torch.cat([t.flatten() for t in mine]) for mine in draws)
+    train_taus, target_taus = (torch.cat([t.flatten() for t in draws]) for _, draws in sampler_draws)
     # each draw is a centre plus a jitter of at most CLUSTER_JITTER: with the same centres every
     # fraction of one lies within two jitters of some fraction of the other, both ways
     distance = (target_taus[:, None] - train_taus[None, :]).abs()
