@@ -127,14 +127,15 @@ def seeds_label(n: int) -> str:
     return f"{n} seed" if n == 1 else f"{n} seeds"
 
 
-def read_eval_csv(path: Path, column: str = "mean_return"):
-    """eval.csv (or calibration.csv, column w1) -> (steps, values), in step order."""
+def read_eval_csv(path: Path, *columns: str):
+    """eval.csv (or calibration.csv, columns w1, mean_error) -> (steps, values of each column), in
+    step order; the column mean_return when none is named."""
     with open(path, newline="") as f:
         rows = [row for row in csv.DictReader(f) if row.get("step")]
     steps = np.array([int(row["step"]) for row in rows], dtype=int)
-    returns = np.array([float(row[column]) for row in rows])
     order = np.argsort(steps, kind="stable")
-    return steps[order], returns[order]
+    values = [np.array([float(row[column]) for row in rows])[order] for column in columns or ("mean_return",)]
+    return (steps[order], *values)
 
 
 def load_runs(sweep_dir: Path) -> list:
@@ -155,8 +156,8 @@ def load_runs(sweep_dir: Path) -> list:
         if (path / "eval.csv").exists():
             run.steps, run.returns = read_eval_csv(path / "eval.csv")
         if (path / "calibration.csv").exists():
-            run.calibration_steps, run.calibration_w1 = read_eval_csv(path / "calibration.csv", column="w1")
-            _, run.calibration_bias = read_eval_csv(path / "calibration.csv", column="mean_error")
+            run.calibration_steps, run.calibration_w1, run.calibration_bias = read_eval_csv(
+                path / "calibration.csv", "w1", "mean_error")
         if (path / "summary.json").exists() and len(run.steps):
             with open(path / "summary.json") as f:
                 run.summary = json.load(f)
