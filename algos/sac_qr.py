@@ -567,10 +567,11 @@ class ReplayBuffer:
         return obs, actions, rewards.squeeze(-1), next_obs, terminated.squeeze(-1)
 
     def state_dict(self):
-        # the filled rows as a CPU copy: torch.save of a slice writes its whole storage (the capacity),
-        # and a copy on the GPU would hold a second buffer there while it is saved
+        # the filled rows as one CPU copy: torch.save of a slice writes its whole storage (the capacity),
+        # and a copy on the GPU would hold a second buffer there while it is saved; the fields are
+        # views of that one copy, whose storage torch.save writes once
         filled = self.fields(self.data[: self.size].to("cpu", copy=True))
-        return {"ptr": self.ptr, "size": self.size, **{key: x.clone() for key, x in zip(self.FIELDS, filled)}}
+        return {"ptr": self.ptr, "size": self.size, **dict(zip(self.FIELDS, filled))}
 
     def load_state_dict(self, state):
         self.ptr, self.size = state["ptr"], state["size"]

@@ -2,6 +2,8 @@
 pieces that make it sync-free (a device-side non-finite flag, a packed replay buffer, the critic
 as a constant of the actor's loss through a frozen view) do what they say."""
 
+import io
+
 import numpy as np
 import pytest
 import torch
@@ -99,6 +101,16 @@ def test_replay_buffer_packs_rows_and_round_trips(m):
     other.load_state_dict(state)
     assert (other.size, other.ptr) == (4, 2)
     assert torch.equal(other.data[:4], rb.data)
+    # a copy: later adds leave it as it was; saved, it holds the filled rows, not the capacity
+    saved = [x.clone() for x in (state[key] for key in rb.FIELDS)]
+    rb.add(np.zeros(3, np.float32), np.zeros(2, np.float32), 9.0, np.zeros(3, np.float32), False)
+    assert all(torch.equal(state[key], x) for key, x in zip(rb.FIELDS, saved))
+    big = m.ReplayBuffer(100_000, obs_dim=3, act_dim=2, device=torch.device("cpu"))
+    for row in rows:
+        big.add(*row)
+    file = io.BytesIO()
+    torch.save(big.state_dict(), file)
+    assert file.tell() < 10_000  # 6 rows of 10 floats and the file's overhead; the capacity is 4 MB
 
 
 def _critic_and_inputs(m):

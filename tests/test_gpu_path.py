@@ -111,11 +111,13 @@ def test_checkpoint_holds_only_the_filled_rows_of_the_buffer(cpu_checkpoint):
     _, run_dir = cpu_checkpoint
     rb = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)["rb"]
     assert rb["size"] == CHECKPOINT_AT < STEPS  # the capacity is STEPS: half of it is empty
+    row_width = sum(rb[key].numel() // rb["size"] for key in BUFFER_KEYS)  # 2 S + A + 2 floats
     for key in BUFFER_KEYS:
         t = rb[key]
         assert t.shape[0] == rb["size"], key
-        # a slice saved as such brings its whole storage, the empty rows too
-        assert t.untyped_storage().nbytes() == t.numel() * t.element_size(), key
+        # a slice saved as such brings its whole storage, the empty rows too: the fields are views of
+        # one storage that holds the filled rows and nothing else
+        assert t.untyped_storage().nbytes() == rb["size"] * row_width * t.element_size(), key
 
 
 def test_load_checkpoint_maps_a_gpu_checkpoint_to_the_cpu(algo, cpu_checkpoint, tmp_path):
