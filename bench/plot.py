@@ -16,6 +16,9 @@ and writes into FIGDIR (default the first DIR/plots/):
 - summary.csv / summary.md: per (environment, algorithm, N), over seeds: the final evaluation
   return (the last row of eval.csv), the best one (the highest row), and the wall time of a run
   (summary.json), each as mean and std;
+- runs.csv / runs.md: one row per run, the seeds one by one: its first evaluation (the untrained
+  actor), the last, the mean of the last --last-evals (its score in rliable/), the best and its
+  step, and its wall time;
 - compute_time.csv / compute_time.md: seconds per 1000 environment steps (a run's wall time, which
   includes its evaluations, / steps * 1000) by algorithm and N, and the ratio to the QR variant of
   the same base algorithm (the paper's section 5.1: IQN and FQF took up to 5 times as long as QR);
@@ -212,6 +215,35 @@ def summary_rows(groups: dict) -> list:
             "wall_time_mean_s": mean_std(wall)[0], "wall_time_std_s": mean_std(wall)[1],
         })
     return rows
+
+
+def run_rows(groups: dict, last_evals: int) -> list:
+    """One row per run: first, final, score (mean of the last `last_evals`) and best evaluation, the
+    best one's step, and the wall time."""
+    rows = []
+    for (env, algo, n), runs in groups.items():
+        for run in runs:
+            best = int(np.argmax(run.returns))
+            rows.append({"env": env, "algo": algo, "n_quantiles": n, "seed": run.seed,
+                         "first_return": float(run.returns[0]), "final_return": float(run.returns[-1]),
+                         "score": final_score(run, last_evals), "best_return": float(run.returns[best]),
+                         "best_step": int(run.steps[best]), "wall_time_s": float(run.summary["wall_time"])})
+    return rows
+
+
+def runs_markdown(rows: list, last_evals: int) -> str:
+    lines = ["# Every run", "",
+             f"First: the first evaluation (the untrained actor); score: the mean of the last {last_evals} "
+             "evaluations (the score of rliable/); best: the highest evaluation, at its step.", ""]
+    for env in sorted({row["env"] for row in rows}):
+        lines += [f"## {env}", "", "| algorithm | N | seed | first | final | score | best (step) | wall time (s) |",
+                  "|---|---:|---:|---:|---:|---:|---:|---:|"]
+        for r in [r for r in rows if r["env"] == env]:
+            lines.append(f"| {r['algo']} | {r['n_quantiles']} | {r['seed']} | {r['first_return']:.1f} "
+                         f"| {r['final_return']:.1f} | {r['score']:.1f} | {r['best_return']:.1f} ({r['best_step']}) "
+                         f"| {r['wall_time_s']:.0f} |")
+        lines.append("")
+    return "\n".join(lines)
 
 
 def compute_time_rows(groups: dict) -> list:
@@ -816,6 +848,9 @@ def main(argv=None) -> int:
     write_csv(out / "compute_time.csv", compute)
     (out / "summary.md").write_text(summary_markdown(summary))
     (out / "compute_time.md").write_text(compute_time_markdown(compute))
+    per_run = run_rows(groups, args.last_evals)
+    write_csv(out / "runs.csv", per_run)
+    (out / "runs.md").write_text(runs_markdown(per_run, args.last_evals))
     aggregates = rliable_outputs(groups, out / "rliable", args.bootstrap_reps, args.last_evals)
     calibration, correlations = calibration_rows(groups, args.last_evals)
     if calibration:
@@ -826,7 +861,7 @@ def main(argv=None) -> int:
                for sweep_dir, runs in runs_of.items() for line in missing_report(sweep_dir, runs)]
     (out / "missing.txt").unlink(missing_ok=True)
     print(f"{len(finished)} finished runs in {len(groups)} groups (env, algorithm, N): "
-          f"{len(figures)} figures, summary.md/.csv, compute_time.md/.csv in {out}; rliable's IQM, "
+          f"{len(figures)} figures, summary.md/.csv, runs.md/.csv, compute_time.md/.csv in {out}; rliable's IQM, "
           f"performance profiles and probability of improvement ({len(aggregates)} files, scores: mean of "
           f"the last {args.last_evals} evaluations; across environments min-max normalised) in {out / 'rliable'}")
     if missing:

@@ -316,6 +316,19 @@ def test_plot_writes_figures_and_tables_that_match_the_runs(tiny_sweep, tmp_path
         assert (f"| {row['algo']} | {row['n_quantiles']} | {len(SWEEP_SEEDS)} | "
                 f"{np.mean(final):.1f} ± {np.std(final):.1f} | {np.mean(best):.1f} ± {np.std(best):.1f} |") in markdown
 
+    # the per-run table: each seed's own first, final, score (mean of the last 5), best and its step
+    rows = read_csv_rows(out / "runs.csv")
+    assert len(rows) == len(SWEEP_ALGOS) * len(SWEEP_NS) * len(SWEEP_SEEDS)
+    for row in rows:
+        run_dir = tiny_sweep["dir"] / run_name(ENV, row["algo"], row["n_quantiles"], int(row["seed"]))
+        steps, returns = read_eval(run_dir / "eval.csv")
+        expected = {"first_return": returns[0], "final_return": returns[-1], "score": np.mean(returns[-5:]),
+                    "best_return": max(returns), "best_step": steps[int(np.argmax(returns))],
+                    "wall_time_s": json.loads((run_dir / "summary.json").read_text())["wall_time"]}
+        for key, value in expected.items():
+            assert float(row[key]) == pytest.approx(value, rel=1e-4, abs=1e-4), key
+    assert f"| {rows[0]['algo']} | {rows[0]['n_quantiles']} | {rows[0]['seed']} |" in (out / "runs.md").read_text()
+
     # the compute-time table: seconds per 1000 steps, and the ratio to QR (1 for the QR scripts)
     rows = read_csv_rows(out / "compute_time.csv")
     assert len(rows) == len(SWEEP_ALGOS) * len(SWEEP_NS)
