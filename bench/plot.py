@@ -24,7 +24,8 @@ and writes into FIGDIR (default the first DIR/plots/):
   the same base algorithm (the paper's section 5.1: IQN and FQF took up to 5 times as long as QR);
 - rliable/ (Agarwal et al. 2021, computed by the rliable library; --bootstrap-reps resamples, seeded):
   the score of a run is the mean of its last --last-evals (5) evaluation returns (fewer if it has
-  fewer); per environment and, when there are two or more, across environments on normalised scores:
+  fewer); per environment and, when there are two or more (not settings of one), across
+  environments on normalised scores:
   - iqm.csv / iqm.md: the interquartile mean over seeds per algorithm and N with its stratified
     bootstrap 95% confidence interval; <env>__iqm.png;
   - <env>__N<n>__performance_profile.png: the fraction of runs scoring above tau, per algorithm,
@@ -231,21 +232,6 @@ def run_rows(groups: dict, last_evals: int) -> list:
     return rows
 
 
-def runs_markdown(rows: list, last_evals: int) -> str:
-    lines = ["# Every run", "",
-             f"First: the first evaluation (the untrained actor); score: the mean of the last {last_evals} "
-             "evaluations (the score of rliable/); best: the highest evaluation, at its step.", ""]
-    for env in sorted({row["env"] for row in rows}):
-        lines += [f"## {env}", "", "| algorithm | N | seed | first | final | score | best (step) | wall time (s) |",
-                  "|---|---:|---:|---:|---:|---:|---:|---:|"]
-        for r in [r for r in rows if r["env"] == env]:
-            lines.append(f"| {r['algo']} | {r['n_quantiles']} | {r['seed']} | {r['first_return']:.1f} "
-                         f"| {r['final_return']:.1f} | {r['score']:.1f} | {r['best_return']:.1f} ({r['best_step']}) "
-                         f"| {r['wall_time_s']:.0f} |")
-        lines.append("")
-    return "\n".join(lines)
-
-
 def compute_time_rows(groups: dict) -> list:
     """Seconds per 1000 steps per (env, algo, N), and the ratio to the same base algorithm's QR."""
     per_1000 = {key: [run.summary["wall_time"] / run.summary["steps"] * 1000 for run in runs]
@@ -278,20 +264,36 @@ def pm(mean, std, digits=1) -> str:
     return f"{mean:.{digits}f} ± {std:.{digits}f}"
 
 
-def summary_markdown(rows: list) -> str:
-    lines = ["# Evaluation return per environment, algorithm and N", "",
-             "Mean ± std over seeds. Final: the last evaluation; best: the highest evaluation of each run; "
-             "wall time: of one run.", ""]
+def per_env_markdown(title: str, intro: str, rows: list, columns: list, cells) -> str:
+    """# title, the intro, then one table per environment (sorted) of its rows: the header `columns`
+    (the first left-aligned, the rest right), one line of cells(row) per row, in the rows' order."""
+    lines = [f"# {title}", "", intro, ""]
     for env in sorted({row["env"] for row in rows}):
-        lines += [f"## {env}", "", "| algorithm | N | seeds | final return | best return | wall time per run (s) |",
-                  "|---|---:|---:|---:|---:|---:|"]
-        for row in [r for r in rows if r["env"] == env]:
-            lines.append(f"| {row['algo']} | {row['n_quantiles']} | {row['seeds']} "
-                         f"| {pm(row['final_return_mean'], row['final_return_std'])} "
-                         f"| {pm(row['best_return_mean'], row['best_return_std'])} "
-                         f"| {pm(row['wall_time_mean_s'], row['wall_time_std_s'])} |")
+        lines += [f"## {env}", "", "| " + " | ".join(columns) + " |", "|---|" + "---:|" * (len(columns) - 1)]
+        lines += ["| " + " | ".join(cells(row)) + " |" for row in rows if row["env"] == env]
         lines.append("")
     return "\n".join(lines)
+
+
+def summary_markdown(rows: list) -> str:
+    return per_env_markdown(
+        "Evaluation return per environment, algorithm and N",
+        "Mean ± std over seeds. Final: the last evaluation; best: the highest evaluation of each run; "
+        "wall time: of one run.", rows,
+        ["algorithm", "N", "seeds", "final return", "best return", "wall time per run (s)"],
+        lambda r: [r["algo"], str(r["n_quantiles"]), str(r["seeds"]), pm(r["final_return_mean"], r["final_return_std"]),
+                   pm(r["best_return_mean"], r["best_return_std"]), pm(r["wall_time_mean_s"], r["wall_time_std_s"])])
+
+
+def runs_markdown(rows: list, last_evals: int) -> str:
+    return per_env_markdown(
+        "Every run",
+        f"First: the first evaluation (the untrained actor); score: the mean of the last {last_evals} "
+        "evaluations (the score of rliable/); best: the highest evaluation, at its step.", rows,
+        ["algorithm", "N", "seed", "first", "final", "score", "best (step)", "wall time (s)"],
+        lambda r: [r["algo"], str(r["n_quantiles"]), str(r["seed"]), f"{r['first_return']:.1f}",
+                   f"{r['final_return']:.1f}", f"{r['score']:.1f}", f"{r['best_return']:.1f} ({r['best_step']})",
+                   f"{r['wall_time_s']:.0f}"])
 
 
 def compute_time_markdown(rows: list) -> str:
