@@ -1,0 +1,16 @@
+"""What is not the method, written once and imported by the six scripts (the scripts hold the method).
+
+    run          RunArgs (the flags every script shares), Run (run folder, config, TensorBoard,
+                 eval.csv, checkpoint/resume, evaluation, model.pt, summary), main() and its exit codes
+    envs         make_env (Box checks, Bullet ids, stochastic tasks), to_env_action, evaluate
+    buffer       the replay buffer
+    checkpoint   atomic saves, checkpoint.pt loading, the random states
+    compile      maybe_compile (torch.compile with a fallback to eager)
+    ensemble     EnsembleLinear (the twin critics as one batched module), frozen_view
+    calibration  the critic's return distribution against rollouts (--calibration-episodes)
+    risk         the distortions of fractions (--risk) and their inverses
+    tracking     Weights & Biases (--track)
+    naming       the setting label of a run's folder (no torch: bench/plot.py reads it)
+
+No module here imports a script. The stochastic-task wrappers are in tasks/stochastic.py.
+"""
