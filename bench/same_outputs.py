@@ -66,6 +66,7 @@ def make(out: Path, tree: Path, algos: list, jobs: int):
     for setting, (extra, names) in SETTINGS.items():
         for algo in (a for a in names if a in algos):
             name = f"{algo}__{setting}"
+            shutil.rmtree(out / name, ignore_errors=True)  # a rerun's TensorBoard events must not add to old ones
             tasks.append((algo, flags(dict(BASE, **extra, output_dir=out.resolve(), run_name=name)), setting == "plain"))
     with ThreadPoolExecutor(jobs) as pool:
         list(pool.map(lambda t: run(tree, *t), tasks))
