@@ -69,7 +69,8 @@ class RunArgs:
     risk_param: Optional[float] = None
     """eta of --risk (default: the IQN paper's cvar 0.25, wang -0.75, cpw 0.71, power -2.0)"""
     eval_freq: int = 5000
-    """evaluate every this many environment steps"""
+    """evaluate every this many environment steps (the paper: 1000, as benchmark.sh passes; five Hopper
+    episodes cost about half as much as 1000 training steps)"""
     eval_episodes: int = 5
     """deterministic episodes per evaluation"""
     calibration_episodes: int = 10
