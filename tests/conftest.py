@@ -1,7 +1,9 @@
 """Shared fixtures of the test suite: which scripts are tested, how they are imported and run.
 
-Every test is parametrized over the script names in ALGOS (or the TD3 / SAC / QR subsets derived
-from it): adding `td3_iqn`, `sac_iqn`, `td3_fqf`, `sac_fqf` to ALGOS extends the whole suite.
+The machinery of algos/utils and algos/tasks is tested once, on its modules (tests/test_run.py,
+test_checkpoint.py, test_stochastic.py, test_calibration.py, test_risk.py, ...); what differs per
+script (the losses, targets, fractions, the update, learning, the command line, bad input, resume)
+is parametrized over the script names in ALGOS (or the TD3 / SAC / QR subsets derived from it).
 
     python -m pytest -q tests        (from the repository root)
 """
@@ -33,13 +35,17 @@ TINY = dict(hidden_dim=32, batch_size=32, learning_starts=50, eval_episodes=1, n
             threads=1, progress=False, seed=3, compile=False, calibration_episodes=0)
 
 # End-to-end runs, one per (script, env), shared by all tests of tests/test_end_to_end.py.
-# Pendulum runs 1000 steps: five time-limit episode ends (every 200 steps); total_timesteps is not
-# a multiple of eval_freq on purpose. All run eagerly: compiling the update costs 20-60 s a script,
-# and tests/test_compiled_update.py runs each script's whole loop compiled against eager.
+# Pendulum runs from the command line (E2E_CLI), 450 steps: two time-limit episode ends (at 200 and
+# 400); total_timesteps is not a multiple of eval_freq on purpose. Hopper (random steps, updates,
+# episodes ended by falls, a 3-dimensional action) runs train() in this process: the command line is
+# the Pendulum run's, and a second process would cost its start (torch, pybullet) again. All run
+# eagerly: compiling the update costs 20-60 s a script, and tests/test_compiled_update.py runs each
+# script's whole loop compiled against eager.
 E2E_ENVS = {
-    "Pendulum-v1": dict(total_timesteps=1000, eval_freq=300),
+    "Pendulum-v1": dict(total_timesteps=450, eval_freq=200),
     "HopperBulletEnv-v0": dict(total_timesteps=300, eval_freq=120),
 }
+E2E_CLI = {"Pendulum-v1"}
 SUBPROCESS_TIMEOUT_S = 300
 
 
@@ -201,10 +207,12 @@ def eval_steps():
 
 
 class E2ERun:
-    """One finished command-line run: the script, its Args overrides, the process and its folder."""
+    """One finished run: the script, its Args overrides, its folder, and the process (a command-line
+    run, E2E_CLI) or train()'s result (a run in this process; proc is None)."""
 
-    def __init__(self, name, env_id, args, proc, run_dir):
+    def __init__(self, name, env_id, args, proc, run_dir, result=None):
         self.name, self.env_id, self.args, self.proc, self.run_dir = name, env_id, args, proc, run_dir
+        self.result = result
         self.module = load_algo(name)
 
     def __repr__(self):
@@ -213,7 +221,7 @@ class E2ERun:
 
 @pytest.fixture(scope="session")
 def e2e_runs(tmp_path_factory):
-    """e2e_runs(name_or_module, env_id) -> E2ERun: the command-line run of E2E_ENVS[env_id], made once per session."""
+    """e2e_runs(name_or_module, env_id) -> E2ERun: the run of E2E_ENVS[env_id], made once per session."""
     cache = {}
 
     def get(name, env_id):
@@ -221,8 +229,11 @@ def e2e_runs(tmp_path_factory):
         if (name, env_id) not in cache:
             output_dir = tmp_path_factory.mktemp(f"e2e_{name}_{env_id}")
             args = dict(tiny_for(name), env=env_id, **E2E_ENVS[env_id], output_dir=str(output_dir), run_name="fixed")
-            proc = _run_script(name, cli_flags(**args))
-            cache[name, env_id] = E2ERun(name, env_id, args, proc, output_dir / "fixed")
+            if env_id in E2E_CLI:
+                proc, result = _run_script(name, cli_flags(**args)), None
+            else:
+                proc, result = None, train_in_process(load_algo(name), args)
+            cache[name, env_id] = E2ERun(name, env_id, args, proc, output_dir / "fixed", result)
         return cache[name, env_id]
 
     return get
@@ -245,8 +256,79 @@ def risky_runs(tmp_path_factory):
     algo = load_algo("sac_qr")
     root = tmp_path_factory.mktemp("risky")
     for risk, param, calibration in [("neutral", None, 200), ("cvar", 0.25, 0)]:
-        algo.train(algo.Args(**dict(tiny_for("sac_qr"), env="tasks.risky:RiskyChoice-v0", n_quantiles=7,
+        train_in_process(algo, dict(tiny_for("sac_qr"), env="tasks.risky:RiskyChoice-v0", n_quantiles=7,
                                     total_timesteps=1500, learning_starts=300, batch_size=64, hidden_dim=32,
                                     eval_freq=1500, seed=1, output_dir=str(root), run_name=risk, risk=risk,
-                                    risk_param=param, calibration_episodes=calibration)))
+                                    risk_param=param, calibration_episodes=calibration))
     return {"root": root, "neutral": root / "neutral", "cvar": root / "cvar"}
+
+
+def train_in_process(module, args: dict) -> dict:
+    """module.train(module.Args(**args)) in this process, with torch's thread count restored after it
+    (TINY's threads=1 would otherwise hold for every later test)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    try:
+        return module.train(module.Args(**args))
+    finally:
+        torch.set_num_threads(threads)
+
+
+# ---------------------------------------------------------------------------------------------
+# Runs stopped at a checkpoint, and checkpoints as a GPU run writes them
+# ---------------------------------------------------------------------------------------------
+
+
+class StopAfterCheckpoint(Exception):
+    """Raised just after checkpoint.pt is written: the run dies there, as a preempted one does."""
+
+
+def interrupted_run(module, args: dict, evaluations_after: int = 0):
+    """train(args) in this process, stopped right after its first checkpoint, or after the
+    `evaluations_after`-th evaluation (model.pt saved) that follows it, as a run preempted between
+    checkpoints is; returns the run folder."""
+    from utils import run
+
+    save_atomic = run.save_atomic
+    saved = []
+
+    def save_then_stop(obj, path):
+        save_atomic(obj, path)
+        name = os.path.basename(path)
+        if name == "checkpoint.pt" or (saved and name == "model.pt"):
+            saved.append(name)
+        if len(saved) == 1 + evaluations_after:
+            raise StopAfterCheckpoint
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(run, "save_atomic", save_then_stop)
+        with pytest.raises(StopAfterCheckpoint):
+            train_in_process(module, args)
+    return os.path.join(args["output_dir"], args["run_name"])
+
+
+def tensors(obj, where="checkpoint"):
+    """(path, tensor) for every tensor in a nest of dicts, lists and tuples."""
+    import torch
+
+    if isinstance(obj, torch.Tensor):
+        yield where, obj
+    elif isinstance(obj, dict):
+        for key, value in obj.items():
+            yield from tensors(value, f"{where}[{key!r}]")
+    elif isinstance(obj, (list, tuple)):
+        for i, value in enumerate(obj):
+            yield from tensors(value, f"{where}[{i}]")
+
+
+def save_as_from_cuda(obj, path):
+    """torch.save with every storage tagged "cuda:0", as a GPU run's checkpoint is: loading it
+    without a map_location needs that GPU."""
+    import torch
+
+    registry = torch.serialization._package_registry
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(torch.serialization, "_package_registry",
+                   [(-1, lambda storage: "cuda:0", lambda storage, location: None), *registry])
+        torch.save(obj, path)

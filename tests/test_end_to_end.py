@@ -1,7 +1,10 @@
-"""Whole runs from the command line: outputs, logs and the saved model (one run per script and env)."""
+"""Whole runs of every script: the command line (--help, a Pendulum run's flags and exit), the
+outputs, logs and the saved model (one run per script and env), and the same seed's same run."""
 
+import dataclasses
 import json
 import math
+import sys
 from dataclasses import asdict
 
 import gymnasium as gym
@@ -21,9 +24,34 @@ def make_env(env_id):
     return gym.make(env_id)
 
 
-def test_exit_code(e2e_run):
+def test_help_lists_every_flag(algo, monkeypatch, capsys):
+    """`python algos/X.py --help` (main() as the script calls it): exit 0, and every field of its Args,
+    the method's and the run's (utils.run.RunArgs), is a flag; nothing is trained."""
+    from utils.run import main
+
+    def no_training(args):
+        raise AssertionError("--help must not train")
+
+    monkeypatch.setattr(sys, "argv", [f"{algo.__name__.removeprefix('algos_')}.py", "--help"])
+    monkeypatch.setenv("COLUMNS", "200")  # one flag per line, however tyro wraps
+    with pytest.raises(SystemExit) as exit_:
+        main(no_training, algo.Args)
+    assert exit_.value.code == 0
+    out = capsys.readouterr().out
+    for field in dataclasses.fields(algo.Args):
+        assert f"--{field.name.replace('_', '-')}" in out, field.name
+
+
+def test_command_line_run(algo, e2e_runs, read_eval_csv):
+    """The Pendulum run, from the command line: exit 0, no traceback, and main()'s last line names the
+    final evaluation (eval.csv's last row) and the run folder."""
+    e2e_run = e2e_runs(algo, "Pendulum-v1")
     assert e2e_run.proc.returncode == 0, e2e_run.proc.stderr
     assert "Traceback" not in e2e_run.proc.stderr
+    _, rows = read_eval_csv(e2e_run.run_dir / "eval.csv")
+    last = e2e_run.proc.stdout.strip().splitlines()[-1]
+    assert last.startswith(f"final evaluation: {float(rows[-1][1]):.2f} +- {float(rows[-1][2]):.2f}; outputs in "), last
+    assert last.endswith(f"outputs in {e2e_run.run_dir}"), last
 
 
 def test_config_json_holds_all_args(e2e_run):
@@ -72,7 +100,7 @@ def test_tensorboard_tags(e2e_run, read_scalars, read_eval_csv):
 
 
 def test_pendulum_episodes_end_at_time_limit(algo, e2e_runs, read_scalars):
-    # every Pendulum episode ends at the 200-step time limit, and a new one starts
+    # every Pendulum episode ends at the 200-step time limit (truncated: it bootstraps), and a new one starts
     e2e_run = e2e_runs(algo, "Pendulum-v1")
     returns = read_scalars(e2e_run.run_dir)["charts/episodic_return"]
     assert [s for s, _ in returns] == list(range(200, e2e_run.args["total_timesteps"] + 1, 200))
@@ -107,15 +135,17 @@ def test_model_loads_and_acts(e2e_run):
     torch.testing.assert_close(batch[0], one)  # deterministic
 
 
-def test_same_seed_same_run(algo, e2e_runs, run_script, read_eval_csv, tmp_path):
+def test_same_seed_same_run(algo, e2e_runs, read_eval_csv, tmp_path):
     # a second run with the same flags, seed included, evaluates and learns exactly the same. On Hopper
-    # only (the shorter run: random steps, updates, episodes ended by falls, evaluations): a rerun
-    # costs as much as the run, and what it checks, the script's seeding, is the same on every task
+    # (random steps, updates, episodes ended by falls, evaluations), in this process as the first run;
+    # tests/test_resume.py compares runs of every script on a deterministic task as well
+    from tests.conftest import train_in_process
+
     e2e_run = e2e_runs(algo, "HopperBulletEnv-v0")
-    proc = run_script(e2e_run.name, **dict(e2e_run.args, output_dir=str(tmp_path)))
-    assert proc.returncode == 0, proc.stderr
+    train_in_process(e2e_run.module, dict(e2e_run.args, output_dir=str(tmp_path)))
     rows = [read_eval_csv(d / "eval.csv")[1] for d in [e2e_run.run_dir, tmp_path / "fixed"]]
     assert [row[:3] for row in rows[1]] == [row[:3] for row in rows[0]]  # all but wall_time
     models = [torch.load(d / "model.pt", weights_only=True) for d in [e2e_run.run_dir, tmp_path / "fixed"]]
-    for key, value in models[0]["actor"].items():
-        assert torch.equal(models[1]["actor"][key], value), key
+    for net in ("actor", "critic"):
+        for key, value in models[0][net].items():
+            assert torch.equal(models[1][net][key], value), (net, key)

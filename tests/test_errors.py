@@ -1,74 +1,109 @@
-"""Bad input, a direct call of train(), and a run stopped by a non-finite loss."""
+"""Bad input and a non-finite loss, per script: a mistake in a method flag is one `error:` line and
+exit status 2 from the command line, with no run folder; every method flag's own check; a run whose
+losses turn NaN stops at that step, keeping what it wrote.
+
+The flags every script shares (utils.run.RunArgs), the tasks make_env refuses, the output folder and
+main()'s exit statuses are the machinery's: tests/test_run.py tests them once.
+"""
 
 import json
-import math
 import re
 
 import pytest
 
 from tests import nan_env
-from tests.conftest import cli_flags, tiny_for
+from tests.conftest import tiny_for, train_in_process
 
-
-@pytest.fixture
-def quick(tiny_args):
-    """Every case is otherwise a tiny Pendulum run, so a script that misses the mistake still ends
-    soon (and the test then fails on its exit status 0)."""
-    return dict(tiny_args, env="Pendulum-v1", total_timesteps=60, eval_freq=60)
-
-
-BAD_INPUTS = {
-    "unknown-env": (dict(env="NoSuchEnv-v0"), "NoSuchEnv"),
-    "discrete-actions": (dict(env="CartPole-v1"), "CartPole"),
-    "zero-quantiles": (dict(n_quantiles=0), "n-quantiles"),
-    "gamma-above-one": (dict(gamma=1.5), "gamma"),
+# (field, bad value, what the message names) for every method flag a script may have: a script is
+# checked on those of its Args' fields that are here
+METHOD_FLAGS = [
+    ("n_quantiles", 0, "--n-quantiles must be at least 1"),
+    ("buffer_size", 0, "--buffer-size must be at least 1"),
+    ("batch_size", 0, "--batch-size must be at least 1"),
+    ("hidden_dim", 0, "--hidden-dim must be at least 1"),
+    ("n_critics", 0, "--n-critics must be at least 1"),
+    ("learning_starts", -1, "--learning-starts must not be negative"),
+    ("learning_rate", 0.0, "--learning-rate must be positive"),
+    ("learning_rate", float("nan"), "--learning-rate must be positive"),
+    ("kappa", 0.0, "--kappa must be positive"),
+    ("gamma", 1.5, "--gamma must lie in [0, 1]"),
+    ("gamma", -0.1, "--gamma must lie in [0, 1]"),
+    ("tau", 0.0, "--tau must lie in (0, 1]"),
+    ("tau", 1.5, "--tau must lie in (0, 1]"),
+    # TD3
+    ("policy_delay", 0, "--policy-delay must be at least 1"),
+    ("exploration_noise", -0.1, "--exploration-noise must not be negative"),
+    ("policy_noise", -0.1, "--policy-noise must not be negative"),
+    ("noise_clip", -0.1, "--noise-clip must not be negative"),
+    # SAC
+    ("alpha", -0.1, "--alpha must not be negative"),
+    # IQN and FQF
+    ("embedding_dim", 0, "--embedding-dim must be at least 1"),
+    ("n_cosines", 0, "--n-cosines must be at least 1"),
+    # IQN
+    ("fraction_pool", 0, "--fraction-pool must be at least 1"),
+    ("n_target_quantiles", -1, "--n-target-quantiles must not be negative"),
+    ("n_policy_quantiles", -1, "--n-policy-quantiles must not be negative"),
+    ("tau_sampling", "gauss", "--tau-sampling"),
+    ("tau_sampling_target", "beta:0,1", "--tau-sampling-target"),
+    # FQF
+    ("fpn_learning_rate", 0.0, "--fpn-learning-rate must be positive"),
+    ("entropy_coef", -0.1, "--entropy-coef must not be negative"),
+]
+# the fields each script must check: its family's (a flag that lost its check fails the test below)
+EXPECTED = {
+    "all": {"n_quantiles", "buffer_size", "batch_size", "hidden_dim", "n_critics", "learning_starts",
+            "learning_rate", "kappa", "gamma", "tau"},
+    "td3": {"policy_delay", "exploration_noise", "policy_noise", "noise_clip"},
+    "sac": {"alpha"},
+    "qr": set(),
+    "iqn": {"embedding_dim", "n_cosines", "fraction_pool", "n_target_quantiles", "n_policy_quantiles",
+            "tau_sampling", "tau_sampling_target"},
+    "fqf": {"embedding_dim", "n_cosines", "fpn_learning_rate", "entropy_coef"},
 }
 
 
-@pytest.mark.parametrize("case", BAD_INPUTS, ids=list(BAD_INPUTS))
-def test_bad_input(algo, quick, case, run_script, assert_error_exit, tmp_path):
-    overrides, named = BAD_INPUTS[case]
-    proc = run_script(algo, **dict(quick, output_dir=str(tmp_path), **overrides))
-    line = assert_error_exit(proc)
-    assert named.lower() in line.lower(), line  # the message names what is wrong
+def test_every_method_flag_is_checked(algo, tiny_args):
+    """check_args rejects each bad method flag with a UserError that names it; the defaults pass."""
+    from utils.checks import UserError
+
+    name = algo.__name__.removeprefix("algos_")
+    fields = set(algo.Args.__dataclass_fields__)
+    expected = EXPECTED["all"] | EXPECTED[name[:3]] | EXPECTED[name[4:]]
+    assert expected <= fields, expected - fields
+    algo.check_args(algo.Args(**tiny_args))
+    problems = []
+    for field, value, message in METHOD_FLAGS:
+        if field not in fields:
+            continue
+        try:
+            algo.check_args(algo.Args(**dict(tiny_args, **{field: value})))
+            problems.append(f"{field}={value}: accepted")
+        except UserError as e:
+            if message not in str(e):
+                problems.append(f"{field}={value}: {e}")
+    assert not problems, problems
+
+
+def test_bad_method_flag_is_one_error_line(algo, tiny_args, run_script, assert_error_exit, tmp_path):
+    """From the command line: exit status 2, one `error:` line naming the flag, no traceback, no run folder."""
+    proc = run_script(algo, **dict(tiny_args, env="Pendulum-v1", total_timesteps=60, eval_freq=60,
+                                   output_dir=str(tmp_path), n_quantiles=0))
+    line = assert_error_exit(proc, code=2)
+    assert "--n-quantiles must be at least 1" in line, line
     assert not any(tmp_path.iterdir()), "a rejected run must not leave a run folder"
 
 
-@pytest.mark.parametrize("env_id", ["Pendulum-v1", "HopperBulletEnv-v0"])
-def test_unwritable_output_dir(algo, quick, env_id, run_script, assert_error_exit, tmp_path):
-    # with a Bullet env too: its banner on stderr must not come before the one-line error
-    regular_file = tmp_path / "a_file"
-    regular_file.write_text("not a folder")
-    proc = run_script(algo, **dict(quick, env=env_id, output_dir=str(regular_file / "runs")))
-    line = assert_error_exit(proc)
-    assert "a_file" in line, line
-    assert regular_file.read_text() == "not a folder"
-
-
-def test_train_called_directly(algo, quick, tmp_path, read_eval_csv):
-    args = algo.Args(**dict(quick, total_timesteps=120, output_dir=str(tmp_path), run_name="direct"))
-    result = algo.train(args)
-    assert isinstance(result, dict)
-    assert isinstance(result["final_mean_return"], float)
-    assert math.isfinite(result["final_mean_return"])
-    assert -16.28 * 200 <= result["final_mean_return"] <= 0  # Pendulum's return range
-    _, rows = read_eval_csv(tmp_path / "direct" / "eval.csv")
-    assert [int(row[0]) for row in rows] == [60, 120]
-    assert result["final_mean_return"] == pytest.approx(float(rows[-1][1]), abs=1e-4)  # the last evaluation
-
-
-def test_non_finite_loss_stops_the_run(algo, tiny_args, run_script, assert_error_exit, tmp_path, read_eval_csv):
+def test_non_finite_loss_stops_the_run(algo, tiny_args, tmp_path, read_eval_csv):
+    """The script records its losses in the non-finite flag: the run stops soon after the rewards turn
+    NaN, naming the step, with the evaluations before it written and model.pt saved at them."""
     total, eval_freq = 400, 50
-    proc = run_script(algo, **dict(
-        tiny_args, env="tests.nan_env:NanReward-v0", total_timesteps=total, eval_freq=eval_freq,
-        output_dir=str(tmp_path), run_name="nan"))
-    line = assert_error_exit(proc, code=1)
-    match = re.search(r"\bstep\s+(\d+)", line)
-    assert match, f"the message must name the step: {line}"
-    step = int(match.group(1))
+    with pytest.raises(FloatingPointError, match=r"^non-finite loss at step \d+$") as error:
+        train_in_process(algo, dict(tiny_args, env="tests.nan_env:NanReward-v0", total_timesteps=total,
+                                    eval_freq=eval_freq, output_dir=str(tmp_path), run_name="nan"))
+    step = int(re.search(r"step (\d+)", str(error.value)).group(1))
     # rewards turn NaN after NAN_AFTER steps; a NaN transition is in a batch of 32 a few steps later
-    assert nan_env.NAN_AFTER < step < total, line
-
+    assert nan_env.NAN_AFTER < step < nan_env.NAN_AFTER + 50, step
     run_dir = tmp_path / "nan"
     with open(run_dir / "config.json") as f:
         assert json.load(f)["env"] == "tests.nan_env:NanReward-v0"
@@ -76,29 +111,12 @@ def test_non_finite_loss_stops_the_run(algo, tiny_args, run_script, assert_error
     assert header[:3] == ["step", "mean_return", "std_return"]
     assert [int(row[0]) for row in rows] == list(range(eval_freq, step, eval_freq))  # the evaluations before it
     assert (run_dir / "model.pt").is_file()  # saved at those evaluations
+    assert not (run_dir / "summary.json").exists()
 
 
-def test_without_pybullet_only_the_bullet_tasks_are_missing(run_script_argv, assert_error_exit, tmp_path):
-    """A machine without pybullet (a GPU image, say) still runs the other tasks; a Bullet id then gets
-    one error line that says what is missing. As a user meets it (a subprocess) for one script; the
-    others' make_env in-process below."""
-    stand_in = tmp_path / "stand_in"
-    stand_in.mkdir()
-    (stand_in / "pybullet_envs_gymnasium.py").write_text('raise ImportError("No module named pybullet")\n')
-    flags = cli_flags(**dict(tiny_for("sac_qr"), total_timesteps=60, eval_freq=60, output_dir=str(tmp_path / "runs")))
-    proc = run_script_argv("sac_qr", "--env", "Pendulum-v1", *flags, pythonpath=[stand_in])
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    proc = run_script_argv("sac_qr", "--env", "HopperBulletEnv-v0", *flags, pythonpath=[stand_in])
-    assert "pybullet_envs_gymnasium is not installed" in assert_error_exit(proc)
-
-
-def test_make_env_without_pybullet(algo, monkeypatch):
-    import sys
-
-    import gymnasium as gym
-
-    monkeypatch.setitem(sys.modules, "pybullet_envs_gymnasium", None)  # importing it raises ImportError
-    monkeypatch.delitem(gym.registry, "HopperBulletEnv-v0", raising=False)  # as in a process that never imported it
-    algo.make_env("Pendulum-v1").close()
-    with pytest.raises(algo.UserError, match="pybullet_envs_gymnasium is not installed"):
-        algo.make_env("HopperBulletEnv-v0")
+def test_non_finite_loss_is_exit_status_1(run_script, assert_error_exit, tmp_path):
+    """The same from the command line (one script: main() turns it into the status): one line, status 1."""
+    proc = run_script("sac_qr", **dict(tiny_for("sac_qr"), env="tests.nan_env:NanReward-v0", total_timesteps=400,
+                                       eval_freq=50, output_dir=str(tmp_path), run_name="nan"))
+    line = assert_error_exit(proc, code=1)
+    assert re.fullmatch(r"error: non-finite loss at step \d+; the outputs written so far are kept", line), line
