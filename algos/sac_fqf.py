@@ -11,98 +11,62 @@ Q(s, a) = sum_i (tau_{i+1} - tau_i) F^-1(tau_hat_i). The FPN follows the 1-Wasse
 
 Choices the paper leaves open, and ours (one line of why each):
 - Twin-critic target: per sample, the critic whose FQF Q is lower supplies all target atoms (its N
-  quantile values): the distributional form of clipped double-Q, so the target stays one distribution.
-- Target fractions: each target critic is evaluated at the fractions its (online) FPN proposes
-  now for (s', a'), from the target critic's features: "current" fractions of the state-action
-  whose distribution the atoms describe. The FQF paper (Algorithm 1) and its common PyTorch port
-  evaluate the target at the fractions of (s, a) instead: with twin critics, each with its own
-  fractions, that costs twice the target evaluations and describes Z(s', a') at (s, a)'s fractions.
-- Target atoms: the N target quantiles (M = N), equally weighted in the loss by default (as FQF,
-  and as the paper ran it). With unequal fractions equally weighted atoms are not the staircase
-  distribution the target critic describes (a biased target), and each critic is regressed onto the
-  other's levels at its own fractions; `--target-atom-weights width` weights atom j by its step's
-  width tau'_{j+1} - tau'_j instead of 1/N, which makes the target that staircase, whatever
-  fractions either critic uses (README, "Sampled fractions per row (IQN) and target atom weights
-  (FQF)").
+  quantile values): the distributional clipped double-Q, so the target stays one distribution.
+- Target fractions: each target critic at the fractions its (online) FPN proposes now for (s', a'),
+  from the target critic's features: the fractions of the state-action the atoms describe. FQF's
+  Algorithm 1 uses (s, a)'s: with twin critics twice the target evaluations, and Z(s', a') read at
+  another state-action's fractions.
+- Target atoms: the N target quantiles, equally weighted (as FQF and the paper); unequal fractions
+  then make a biased target, so `--target-atom-weights width` weights atom j by its step's width
+  tau'_{j+1} - tau'_j: the target critic's staircase (docs/results/fraction-sampling.md).
 - Critic loss: each critic's quantile Huber loss at its own tau_hat (detached: the FPN learns from
-  the W1 gradient alone), summed over the critics (as SB3 and CleanRL sum the two MSE losses).
+  the W1 gradient alone), summed over the critics (as SB3 sums the two MSE losses).
 - FPN loss: sum_i dW1/dtau_i * tau_i over the inner fractions (F^-1 detached) minus 0.05 times the
-  entropy of the proposal, summed over the critics; the F^-1 values are those before the step.
-- Proposal floor: p = 0.999 softmax + 0.001 / N, cumulated in float64, end points set to 0 and 1:
+  proposal's entropy, summed over the critics; the F^-1 values are those before the step.
+- Proposal floor: p = 0.999 softmax + 0.001 / N, cumulated in float64, ends set to 0 and 1:
   strictly increasing fractions for any logits (a plain softmax underflows to 0 at large gaps).
-- FPN start: weights 0.01 x nn.Linear's, bias 0 (the common FQF code: xavier, gain 0.01), so the
-  first proposals are nearly equal fractions.
-- Actor objective: maximise min over both critics of the FQF Q - alpha log pi, as SAC; the
-  fractions proposed for (s, pi(s)) are constants of the actor's loss (the FPN input is detached).
-- Quantile network (IQN's): psi(s, a) = tanh(L2(tanh(L1([s, a])))) with L2 of width --embedding-dim
-  (256, the hidden width; the paper's 3136 is the Atari IQN conv-feature size), phi(tau) =
-  ReLU(W cos(pi i tau) + b), i < 64, merged by a Hadamard product right before the last layer
-  (E -> 1): only the embedding and that layer run per fraction, B x N x (64 + 1) x E multiply-adds,
-  four times per update (target, loss, inner fractions, actor): this sets FQF's cost.
-- Hidden width 256: the paper's table prints 265, read as a typo for the usual 256 (--hidden-dim).
-- One learning rate (paper: 5e-4) for critic, actor and entropy coefficient, as SB3 does; the FPN
-  uses RMSprop (alpha 0.95, eps 1e-5, lr 5e-6), the paper's values (torch adds eps outside the root).
-- Actor and critic updated once per environment step, target networks by polyak 0.005 every step,
-  log std clipped to [-20, 2]: SB3's SAC, which the paper's code followed.
-- learning_starts 5000 uniform random steps: fills the buffer with diverse data first (CleanRL's
-  value; SB3 uses 100, which lets early updates overfit a handful of transitions).
-- Default N = 25: between the paper's 7 and 51; its main result is that N barely matters.
-- Evaluation every 5000 steps by default (the paper: every 1000; benchmark.sh passes 1000): five
-  deterministic episodes on Hopper cost about half as much time as 1000 training steps.
-- Stochastic tasks (--reward-noise, --action-noise, --sticky-actions, --obs-noise; all off by
-  default): wrappers on the training and the evaluation environment alike, each with its own random
-  stream seeded at every seeded reset (from --seed, as the environments), so a run is reproducible.
-- Risk (--risk, default neutral: the method as published): only the actor's objective takes the
-  distorted value Q_beta (Dabney et al. 2018's distortions of the fractions); the critics' loss and
-  the twin-critic choice of the target keep the mean Q, so the critics still learn the return
-  distribution of the policy, now a risk-sensitive one; evaluation runs the actor, so it follows.
-- Q_beta for FQF: exact for the staircase at the proposed fractions, weights G(tau_{i+1}) - G(tau_i);
-  the FPN keeps proposing the fractions that minimise W1 (what it learns is unchanged).
-- Calibration (--calibration-episodes K, at every evaluation): from one initial state s0 (its own
-  random stream: training and eval.csv are the same with and without it) and a0 = the evaluated
-  policy's action there, the critic's distribution of Z(s0, a0) (of the critic with the lower Q, the
-  one whose atoms the target uses) is compared with K soft discounted returns of a0 and then the
-  stochastic actor, sum_t gamma^t r_t - alpha sum_{t>=1} gamma^t log pi(a_t|s_t), as the soft target
-  describes. A time-limit end bootstraps in the target, so the rollouts go on past it until
-  gamma^t < 1e-3; a termination ends them. Logged: the exact 1-Wasserstein distance and predicted Q
-  minus the mean return.
-  The critic's distribution: the staircase at its proposed fractions, atom i of probability tau_{i+1} - tau_i.
+- FPN start: weights 0.01 x nn.Linear's, bias 0 (the common FQF code): nearly equal fractions.
+- Actor: maximise min over both critics of the FQF Q - alpha log pi, as SAC; the fractions proposed
+  for (s, pi(s)) are constants of the actor's loss (the FPN input is detached).
+- Quantile network (IQN's): psi(s, a) = tanh(L2(tanh(L1([s, a])))), L2 of width E = 256 (the
+  paper's 3136 is the Atari conv-feature size), phi(tau) = ReLU(W cos(pi i tau) + b), i < 64,
+  merged by a Hadamard product right before the last layer (E -> 1): only the embedding and that
+  layer run per fraction, four times per update (target, loss, inner fractions, actor): FQF's cost.
+- Hidden width 256 (the paper's 265: a typo); one learning rate (paper: 5e-4) for critic, actor and
+  entropy coefficient, as SB3; updates every step, polyak 0.005, log std in [-20, 2]: SB3's SAC;
+  the FPN: RMSprop (alpha 0.95, eps 1e-5, lr 5e-6), the paper's (torch adds eps outside the root).
+- learning_starts 5000 uniform random steps (CleanRL's; SB3's 100 overfits a few transitions);
+  default N = 25, between the paper's 7 and 51 (its main result: N barely matters).
 - A time-limit end (truncated) bootstraps from the real final observation; only terminated stops it.
+- --risk: Q_beta exact for the staircase at the proposed fractions, w_i = G(tau_{i+1}) - G(tau_i);
+  the FPN keeps minimising W1. Calibration: the staircase, atom i of probability tau_{i+1} - tau_i.
+Evaluation, calibration, stochastic tasks, risk, video, W&B, resume: docs/features.md (utils/).
 """
 
-import contextlib
-import copy
-import csv
-import json
-import logging
 import math
-import os
-import random
-import sys
-import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
+from functools import partial
 from typing import Literal, Optional
 
-import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-import tyro
-from torch.utils.tensorboard import SummaryWriter
-from tqdm import tqdm
+
+from utils import checks
+from utils.buffer import ReplayBuffer
+from utils.calibration import Calibration
+from utils.compile import compiled_kernel, maybe_compile
+from utils.envs import to_env_action
+from utils.ensemble import EnsembleLinear, frozen_view
+from utils.risk import staircase_weights
+from utils.run import Run, RunArgs, main
 
 
 @dataclass
-class Args:
-    env: str = "HopperBulletEnv-v0"
-    """gymnasium id of the environment (Box action space); `module:EnvId` imports module first"""
+class Args(RunArgs):
     n_quantiles: int = 25
     """number N of quantiles each critic predicts"""
-    seed: int = 1
-    """seed of the run (python, numpy, torch, environment)"""
-    total_timesteps: int = 1_000_000
-    """environment steps of the whole run"""
     learning_starts: int = 5000
     """uniform random steps before learning starts"""
     buffer_size: int = 1_000_000
@@ -136,56 +100,15 @@ class Args:
     """entropy coefficient (its start value when autotuned)"""
     autotune: bool = True
     """tune alpha automatically towards the target entropy -dim(A)"""
-    reward_noise: float = 0.0
-    """a stochastic task: the reward plus N(0, SIGMA^2), in training and evaluation (0: off)"""
-    action_noise: float = 0.0
-    """a stochastic task: N(0, SIGMA^2) on the executed action, in the normalised box [-1, 1], clipped (0: off)"""
-    sticky_actions: float = 0.0
-    """a stochastic task: with probability P the previous action is executed again (Machado et al. 2018; 0: off)"""
-    obs_noise: float = 0.0
-    """a stochastic task: N(0, SIGMA^2) on every observation the agent sees (0: off)"""
-    risk: str = "neutral"
-    """neutral, cvar, wang, cpw or power: the distortion of fractions in the actor's objective Q_beta (neutral: Q)"""
-    risk_param: Optional[float] = None
-    """eta of --risk (default: the IQN paper's cvar 0.25, wang -0.75, cpw 0.71, power -2.0)"""
-    eval_freq: int = 5000
-    """evaluate every this many environment steps"""
-    eval_episodes: int = 5
-    """deterministic episodes per evaluation"""
-    calibration_episodes: int = 10
-    """rollouts per evaluation that the critic's return distribution is compared with (0: off; see the header)"""
-    output_dir: str = "runs"
-    """folder that holds the run folders"""
-    run_name: Optional[str] = None
-    """name of this run's folder (default: env__algo__N__seed__time)"""
-    resume: bool = False
-    """continue from the run folder's checkpoint.pt if there is one (needs --run-name)"""
-    checkpoint_freq: int = 50_000
-    """write checkpoint.pt (networks, optimisers, replay buffer, RNG states) every this many steps"""
-    cuda: bool = True
-    """use the GPU when there is one"""
-    compile: bool = True
-    """torch.compile the whole update, as CUDA graphs on a GPU (a one-off 30-90 s, then faster steps)"""
-    threads: int = 0
-    """torch CPU threads (0: torch's default, one per core)"""
-    progress: bool = True
-    """show a progress bar (only when stderr is a terminal)"""
-    log_freq: int = 100
-    """write training scalars and steps/s every this many environment steps"""
-    capture_video: bool = False
-    """record the first episode of every --video-freq-th evaluation as videos/eval-step<step>-episode-<k>.mp4"""
-    video_freq: int = 10
-    """with --capture-video, record every this many evaluations (a rendered Hopper frame costs ~30x a step)"""
-    track: bool = False
-    """log the run to Weights & Biases: config, every TensorBoard scalar, the videos (pip install -r requirements-track.txt)"""
-    wandb_project_name: str = "distributional-td3-sac"
-    """the Weights & Biases project of --track"""
-    wandb_entity: Optional[str] = None
-    """the Weights & Biases entity (user or team) of --track (default: yours)"""
 
 
-class UserError(Exception):
-    """A mistake in the input: reported as one line, exit status 2, no traceback."""
+def check_args(args: Args):
+    """The method's flags (utils.run checks the rest)."""
+    checks.at_least_one(args, "n_quantiles", "buffer_size", "batch_size", "hidden_dim", "n_critics", "embedding_dim",
+                        "n_cosines")
+    checks.not_negative(args, "learning_starts", "alpha", "entropy_coef")
+    checks.positive(args, "learning_rate", "kappa", "fpn_learning_rate")
+    checks.check_discount(args)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -352,89 +275,6 @@ def bellman_target(rewards, terminated, next_atoms, next_log_prob, alpha, gamma:
     return rewards.unsqueeze(-1) + gamma * (1 - terminated.unsqueeze(-1)) * soft_atoms
 
 
-# Risk-sensitive policies (--risk): the actor maximises a distorted expectation of the return,
-# Q_beta(s, a) = E_{tau ~ U(0, 1)}[F^-1_{Z(s, a)}(beta(tau))]; what the critic learns is unchanged.
-
-RISK_PARAMS = {"cvar": 0.25, "wang": -0.75, "cpw": 0.71, "power": -2.0}  # --risk-param's defaults
-CPW_MIN = 0.28  # below it, cpw's beta is not increasing (not a distortion of fractions)
-
-
-def distortion(taus: torch.Tensor, risk: str, eta: float) -> torch.Tensor:
-    """The distortion beta of fractions (Dabney et al. 2018, IQN, "Risk-sensitive reinforcement learning"):
-
-        neutral  beta(tau) = tau
-        cvar     beta(tau) = eta * tau                                        eta in (0, 1]
-        wang     beta(tau) = Phi(Phi^-1(tau) + eta)                           eta < 0 averse, > 0 seeking
-        cpw      beta(tau) = tau^eta / (tau^eta + (1 - tau)^eta)^(1 / eta)    eta in [0.28, 10]
-        power    beta(tau) = tau^(1 / (1 + |eta|))         if eta >= 0        (seeking)
-                             1 - (1 - tau)^(1 / (1 + |eta|))  if eta < 0      (averse)
-
-    taus (...) in [0, 1] -> (...) in [0, 1], increasing, beta(0) = 0, beta(1) = 1.
-    """
-    if risk == "neutral":
-        return taus
-    if risk == "cvar":
-        return eta * taus
-    if risk == "wang":
-        return torch.special.ndtr(torch.special.ndtri(taus) + eta)
-    if risk == "cpw":
-        up, down = taus.pow(eta), (1 - taus).pow(eta)
-        return up / (up + down).pow(1 / eta)
-    if eta >= 0:
-        return taus.pow(1 / (1 + eta))
-    return 1 - (1 - taus).pow(1 / (1 - eta))
-
-
-def distortion_inverse(u: torch.Tensor, risk: str, eta: float) -> torch.Tensor:
-    """G = beta^-1, the distribution function of beta(U), U ~ U(0, 1): P(beta(U) <= u) = G(u).
-
-        neutral  G(u) = u
-        cvar     G(u) = min(u / eta, 1)
-        wang     G(u) = Phi(Phi^-1(u) - eta)
-        cpw      G(u) = the t with beta(t) = u: bisection, 48 halvings in float64 (no closed form)
-        power    G(u) = u^(1 + |eta|) (eta >= 0),  1 - (1 - u)^(1 + |eta|) (eta < 0)
-
-    u (...) in [0, 1] -> (...) in [0, 1], with G(0) = 0 and G(1) = 1.
-    """
-    if risk == "neutral":
-        return u
-    if risk == "cvar":
-        return (u / eta).clamp(max=1.0)
-    if risk == "wang":
-        return torch.special.ndtr(torch.special.ndtri(u) - eta)
-    if risk == "power":
-        return u.pow(1 + eta) if eta >= 0 else 1 - (1 - u).pow(1 - eta)
-    return cpw_inverse(u, eta)
-
-
-# compiled (the actor's update weighs the proposed fractions), the 48 halvings unroll into a graph
-# that takes minutes to compile: eager (a graph break)
-@torch.compiler.disable
-def cpw_inverse(u: torch.Tensor, eta: float) -> torch.Tensor:
-    """G(u) for cpw: the t in [0, 1] with beta(t) = u, by bisection (beta is increasing), in float64."""
-    target = u.double()
-    lo, hi = torch.zeros_like(target), torch.ones_like(target)
-    for _ in range(48):  # keep the half whose ends straddle u
-        mid = (lo + hi) / 2
-        below = distortion(mid, "cpw", eta) < target
-        lo, hi = torch.where(below, mid, lo), torch.where(below, hi, mid)
-    t = torch.where(target <= 0, 0.0, torch.where(target >= 1, 1.0, (lo + hi) / 2))
-    return t.to(u.dtype)
-
-
-def staircase_weights(taus: torch.Tensor, risk: str, eta: float) -> torch.Tensor:
-    """The weight of each step of a staircase quantile function in Q_beta, exactly:
-
-        F^-1(v) = theta_i for v in [tau_i, tau_{i+1})   =>   Q_beta = sum_i w_i theta_i,
-        w_i = P(tau_i <= beta(U) < tau_{i+1}) = G(tau_{i+1}) - G(tau_i),  i = 0..N-1
-
-    taus (..., N+1) from tau_0 = 0 to tau_N = 1 -> (..., N), each w_i >= 0, summing to 1
-    (neutral: the widths tau_{i+1} - tau_i).
-    """
-    g = distortion_inverse(taus, risk, eta)
-    return g[..., 1:] - g[..., :-1]
-
-
 def risk_q_value(taus: torch.Tensor, quantiles: torch.Tensor, risk: str, eta: float) -> torch.Tensor:
     """Q_beta of the staircase at the proposed fractions (fqf_q_value when neutral):
 
@@ -448,37 +288,6 @@ def risk_q_value(taus: torch.Tensor, quantiles: torch.Tensor, risk: str, eta: fl
 # ---------------------------------------------------------------------------------------------
 # Networks
 # ---------------------------------------------------------------------------------------------
-
-
-def frozen_view(module: nn.Module, members: Optional[int] = None) -> nn.Module:
-    """`module` as a constant of a loss: a copy whose parameters are detached views of module's (the
-    same storage: every optimiser step and checkpoint load shows through; no gradient reaches them),
-    so gradients flow to its inputs only, without toggling requires_grad. members: only the first
-    `members` critics of every (C, ...) ensemble parameter."""
-    view = copy.deepcopy(module)
-    for name, p in module.named_parameters():
-        owner_name, _, attr = name.rpartition(".")
-        owner = view.get_submodule(owner_name)
-        del owner._parameters[attr]
-        owner.register_buffer(attr, p.detach()[:members], persistent=False)
-    return view
-
-
-class EnsembleLinear(nn.Module):
-    """n parallel linear layers, applied with one batched matrix product: (n, B, in) -> (n, B, out).
-
-    The twin critics are one module so that each layer is one matmul for both (speed); each member
-    is initialised as nn.Linear would be, independently.
-    """
-
-    def __init__(self, n: int, in_features: int, out_features: int):
-        super().__init__()
-        bound = 1 / math.sqrt(in_features)
-        self.weight = nn.Parameter(torch.empty(n, in_features, out_features).uniform_(-bound, bound))
-        self.bias = nn.Parameter(torch.empty(n, 1, out_features).uniform_(-bound, bound))
-
-    def forward(self, x):
-        return torch.baddbmm(self.bias, x, self.weight)
 
 
 class ImplicitQuantileCritics(nn.Module):
@@ -574,492 +383,26 @@ class Actor(nn.Module):
 
 
 # ---------------------------------------------------------------------------------------------
-# Environment, replay buffer, evaluation, outputs
+# The calibration hooks (utils.calibration): the critic's Z(s, a), and the policy the target describes
 # ---------------------------------------------------------------------------------------------
 
 
-NOISE_FLAGS = ("reward_noise", "action_noise", "sticky_actions", "obs_noise")  # make_env's stochastic-task flags
-
-
-class SeededNoise(gym.Wrapper):
-    """A wrapper with its own random stream, reseeded from the seed of every seeded reset (the stream
-    number keeps the four wrappers' draws apart): the same seed gives the same noise."""
-
-    STREAM = 0
-
-    def __init__(self, env, scale: float):
-        super().__init__(env)
-        self.scale = scale
-        self.rng = np.random.default_rng([0, self.STREAM])
-
-    def reset(self, *, seed=None, options=None):
-        if seed is not None:
-            self.rng = np.random.default_rng([seed, self.STREAM])
-        return self.env.reset(seed=seed, options=options)
-
-
-class RewardNoise(SeededNoise):
-    """--reward-noise SIGMA: r + N(0, SIGMA^2); transitions unchanged, the return's variance grows."""
-
-    STREAM = 1
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        return obs, float(reward) + self.scale * self.rng.standard_normal(), terminated, truncated, info
-
-
-class ActionNoise(SeededNoise):
-    """--action-noise SIGMA: the executed action is a + N(0, SIGMA^2) in the normalised box [-1, 1],
-    clipped to it, then mapped to the environment's box."""
-
-    STREAM = 2
-
-    def step(self, action):
-        low, high = self.env.action_space.low, self.env.action_space.high
-        unit = 2 * (np.asarray(action, dtype=np.float64) - low) / (high - low) - 1
-        unit = np.clip(unit + self.scale * self.rng.standard_normal(unit.shape), -1.0, 1.0)
-        return self.env.step((low + (unit + 1) / 2 * (high - low)).astype(self.env.action_space.dtype))
-
-
-class StickyActions(SeededNoise):
-    """--sticky-actions P: with probability P the previous step's action is executed again instead of a
-    (never at an episode's first step), as Machado et al. 2018's sticky actions for the ALE."""
-
-    STREAM = 3
-
-    def reset(self, *, seed=None, options=None):
-        self.previous = None
-        return super().reset(seed=seed, options=options)
-
-    def step(self, action):
-        if self.previous is not None and self.rng.random() < self.scale:
-            action = self.previous
-        self.previous = np.array(action, copy=True)
-        return self.env.step(action)
-
-
-class ObservationNoise(SeededNoise):
-    """--obs-noise SIGMA: the agent sees s + N(0, SIGMA^2) (after reset and every step); the task's
-    state is unchanged."""
-
-    STREAM = 4
-
-    def noisy(self, obs):
-        return (obs + self.scale * self.rng.standard_normal(obs.shape)).astype(obs.dtype)
-
-    def reset(self, *, seed=None, options=None):
-        obs, info = super().reset(seed=seed, options=options)
-        return self.noisy(obs), info
-
-    def step(self, action):
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        return self.noisy(obs), reward, terminated, truncated, info
-
-
-def make_stochastic(env: gym.Env, reward_noise=0.0, action_noise=0.0, sticky_actions=0.0, obs_noise=0.0) -> gym.Env:
-    """The task with the noises that are not 0: sticky actions decide which action is executed,
-    action noise then perturbs it (StickyActions outside ActionNoise); reward and observation noise
-    act on what comes back."""
-    if action_noise > 0:
-        env = ActionNoise(env, action_noise)
-    if sticky_actions > 0:
-        env = StickyActions(env, sticky_actions)
-    if reward_noise > 0:
-        env = RewardNoise(env, reward_noise)
-    if obs_noise > 0:
-        env = ObservationNoise(env, obs_noise)
-    return env
-
-
-def make_env(env_id: str, render_mode: Optional[str] = None, **noise) -> gym.Env:
-    """gym.make with the Bullet ids registered; a user mistake becomes a UserError. render_mode goes
-    to gym.make (algos/evaluate.py --video records with "rgb_array"); noise, the NOISE_FLAGS' values,
-    makes the task stochastic (make_stochastic)."""
-    try:
-        import pybullet_envs_gymnasium  # noqa: F401  (registers HopperBulletEnv-v0 and friends)
-    except ImportError:  # only the Bullet tasks need it (a GPU image may lack pybullet)
-        bullet_missing = True
-    else:
-        bullet_missing = False
-    try:
-        # only when asked: a custom env class need not take render_mode
-        env = gym.make(env_id, **({"render_mode": render_mode} if render_mode else {}))
-    except (gym.error.Error, ImportError, ValueError) as e:
-        hint = " (pybullet_envs_gymnasium is not installed)" if bullet_missing and "Bullet" in env_id else ""
-        raise UserError(f"unknown environment {env_id!r}{hint}: {e}") from None
-    space = env.action_space
-    if not isinstance(space, gym.spaces.Box):
-        env.close()
-        raise UserError(f"environment {env_id!r} has a {type(space).__name__} action space; this script needs a Box")
-    if not (np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))):
-        env.close()
-        raise UserError(f"environment {env_id!r} has an unbounded action space; a tanh policy needs finite bounds")
-    if not isinstance(env.observation_space, gym.spaces.Box) or len(env.observation_space.shape) != 1:
-        env.close()
-        raise UserError(f"environment {env_id!r} needs a flat Box observation space, got {env.observation_space}")
-    return gym.wrappers.RecordEpisodeStatistics(make_stochastic(env, **noise))
-
-
-class ReplayBuffer:
-    """Transitions (s, a, r, s', terminated) on the training device, sampled uniformly.
-
-    Each transition is one row [s, a, r, s', terminated] of one tensor: adding it is one copy (on
-    CUDA from pinned memory, without waiting for the GPU), sampling one gather.
-    """
-
-    FIELDS = ("obs", "actions", "rewards", "next_obs", "terminated")
-
-    def __init__(self, capacity, obs_dim, act_dim, device):
-        self.capacity, self.size, self.ptr = capacity, 0, 0
-        self.widths = [obs_dim, act_dim, 1, obs_dim, 1]  # the FIELDS' columns
-        self.data = torch.zeros(capacity, sum(self.widths), device=device)
-        self.pinned = self.data.device.type == "cuda"
-
-    def add(self, obs, action, reward, next_obs, terminated):
-        row = torch.from_numpy(np.concatenate([obs, action, [reward], next_obs, [terminated]], dtype=np.float32))
-        # a pinned copy per row: the caching host allocator reuses it only once the GPU has read it
-        self.data[self.ptr].copy_(row.pin_memory() if self.pinned else row, non_blocking=True)
-        self.ptr = (self.ptr + 1) % self.capacity
-        self.size = min(self.size + 1, self.capacity)
-
-    def fields(self, rows):
-        """(obs, actions, rewards, next_obs, terminated) of rows (B, width): (B, S), (B, A), (B,), (B, S), (B,)."""
-        obs, actions, rewards, next_obs, terminated = rows.split(self.widths, dim=-1)
-        return obs, actions, rewards.squeeze(-1), next_obs, terminated.squeeze(-1)
-
-    def state_dict(self):
-        # the filled rows as one CPU copy: torch.save of a slice writes its whole storage (the capacity),
-        # and a copy on the GPU would hold a second buffer there while it is saved; the fields are
-        # views of that one copy, whose storage torch.save writes once
-        filled = self.fields(self.data[: self.size].to("cpu", copy=True))
-        return {"ptr": self.ptr, "size": self.size, **dict(zip(self.FIELDS, filled))}
-
-    def load_state_dict(self, state):
-        self.ptr, self.size = state["ptr"], state["size"]
-        columns = [state[key].reshape(self.size, -1) for key in self.FIELDS]
-        self.data[: self.size] = torch.cat(columns, dim=-1).to(self.data.device)
-
-    def sample(self, batch_size):
-        idx = torch.randint(self.size, (batch_size,), device=self.data.device)
-        return self.fields(self.data[idx])
-
-
-def to_env_action(action: np.ndarray, space: gym.spaces.Box) -> np.ndarray:
-    """Map a normalised action in [-1, 1]^A to the environment's box."""
-    return space.low + (action + 1.0) * 0.5 * (space.high - space.low)
-
-
-def check_renders(env: gym.Env, env_id: str):
-    """--capture-video needs frames: a task that cannot render (classic control without pygame)
-    stops the run now, with one line, not at its first evaluation."""
-    try:
-        env.reset()
-        env.render()
-    except gym.error.DependencyNotInstalled as e:
-        env.close()
-        raise UserError(f"--capture-video: {env_id} cannot render frames ({str(e).splitlines()[0]})") from None
-
-
-def evaluate(actor, env, episodes, device):
-    """Mean and std of the return of `episodes` deterministic episodes."""
-    returns = []
-    for _ in range(episodes):
-        obs, _ = env.reset()
-        done, total = False, 0.0
-        while not done:
-            with torch.no_grad():
-                action = actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)).cpu().numpy()
-            obs, reward, terminated, truncated, _ = env.step(to_env_action(action, env.action_space))
-            total += float(reward)
-            done = terminated or truncated
-        returns.append(total)
-    return float(np.mean(returns)), float(np.std(returns))
-
-
-# TRY NOT TO MODIFY (plumbing of the calibration measure; what is compared is in the header and in
-# train()'s critic_distribution and target_policy)
-CALIBRATION_DISCOUNT_FLOOR = 1e-3  # the rollouts stop when gamma^t falls below it
-CALIBRATION_MAX_STEPS = 10_000  # and after at most this many steps (gamma = 1)
-
-
-def wasserstein1(atoms_a, weights_a, atoms_b, weights_b) -> float:
-    """The 1-Wasserstein distance between two distributions on the line, sum_j w_j delta(x_j) each, exactly:
-
-        W1 = int_0^1 |F_a^-1(u) - F_b^-1(u)| du     (both quantile functions are staircases)
-
-    atoms (n,), weights (n,) >= 0 summing to 1, in any order -> a float.
-    """
-    def staircase(atoms, weights):
-        order = np.argsort(atoms, kind="stable")
-        cumulative = np.cumsum(np.asarray(weights, dtype=np.float64)[order])
-        return np.asarray(atoms, dtype=np.float64)[order], cumulative / cumulative[-1]
-
-    xa, ca = staircase(atoms_a, weights_a)
-    xb, cb = staircase(atoms_b, weights_b)
-    edges = np.union1d(ca, cb)  # every step end of either, in (0, 1]
-    lengths = np.diff(edges, prepend=0.0)
-    middles = edges - lengths / 2  # F^-1 is constant on each piece: read it in the middle
-    qa = xa[np.minimum(np.searchsorted(ca, middles), len(xa) - 1)]
-    qb = xb[np.minimum(np.searchsorted(cb, middles), len(xb) - 1)]
-    return float(np.sum(lengths * np.abs(qa - qb)))
-
-
-def calibration_horizon(gamma: float) -> int:
-    """Steps until gamma^t < CALIBRATION_DISCOUNT_FLOOR (at most CALIBRATION_MAX_STEPS)."""
-    if gamma >= 1.0:
-        return CALIBRATION_MAX_STEPS
-    if gamma <= 0.0:
-        return 1
-    return min(CALIBRATION_MAX_STEPS, math.ceil(math.log(CALIBRATION_DISCOUNT_FLOOR) / math.log(gamma)))
-
-
-def reseed_noise(env: gym.Env, seed):
-    """Give the environment's own generator and every stochastic-task wrapper of env a stream of its
-    own from `seed` (a list of ints), after the reset that drew s0: rollouts from one reset seed (one
-    s0) then draw independent transitions, rewards and noise."""
-    env.unwrapped.np_random = np.random.default_rng([*seed, 99])
-    while isinstance(env, gym.Wrapper):
-        if isinstance(env, SeededNoise):
-            env.rng = np.random.default_rng([*seed, env.STREAM])
-        env = env.env
-
-
-def calibration_rollouts(env, first_action, policy, episodes: int, reset_seed: int, gamma: float, device):
-    """`episodes` discounted returns from the state `env.reset(seed=reset_seed)` gives: first_action
-    (normalised), then policy(obs tensor) -> (action (A,), log-prob term to subtract, already times
-    alpha: 0 for TD3), through the time limit until gamma^t is negligible or a termination."""
-    horizon = calibration_horizon(gamma)
-    returns = []
-    for k in range(episodes):
-        env.reset(seed=reset_seed)
-        reseed_noise(env, [reset_seed, k])
-        action, total, discount = first_action, 0.0, 1.0
-        for _ in range(horizon):
-            obs, reward, terminated, _, _ = env.step(to_env_action(action, env.action_space))
-            total += discount * float(reward)
-            discount *= gamma
-            if terminated:  # a time-limit end (truncated) bootstraps in the target: go on through it
-                break
-            with torch.no_grad():
-                next_action, entropy_term = policy(torch.as_tensor(obs, dtype=torch.float32, device=device))
-            action = next_action.cpu().numpy()
-            total -= discount * float(entropy_term)
-        returns.append(total)
-    return np.array(returns)
-
-
-def calibration_figure(atoms, weights, returns, step: int):
-    """The critic's quantile function (a staircase) and the rollouts' empirical one, on one axes."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5, 3.4))
-    for values, probs, label in [(atoms, weights, "critic"), (returns, np.full(len(returns), 1 / len(returns)), "rollouts")]:
-        order = np.argsort(values, kind="stable")
-        ends = np.cumsum(np.asarray(probs, dtype=np.float64)[order])
-        ax.step(np.concatenate([[0.0], ends]), np.concatenate([[values[order][0]], values[order]]), where="pre", label=label)
-    ax.set_xlabel("fraction tau")
-    ax.set_ylabel("quantile of the return")
-    ax.set_title(f"Z(s0, a0) at step {step}", fontsize=9)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    return fig
-
-
-def open_resumed_csv(path: str, header: list, start_step: int):
-    """A CSV log (eval.csv, calibration.csv) opened for writing, with its header and the rows a
-    resumed run wrote up to its checkpoint's step -> (file, writer, those rows)."""
-    kept = []
-    if start_step and os.path.exists(path):
-        with open(path, newline="") as f:
-            kept = [row for row in list(csv.reader(f))[1:] if row and int(row[0]) <= start_step]
-    file = open(path, "w", newline="")
-    writer = csv.writer(file)
-    writer.writerows([header, *kept])
-    file.flush()
-    return file, writer, kept
-
-
-def maybe_compile(fn, enabled: bool, cuda_graphs: bool = False):
-    """torch.compile(fn) if enabled, with mode="reduce-overhead" (CUDA graphs: the whole function one
-    launch) when cuda_graphs; should compiling fail (no C++ compiler, say), fn itself, with a warning."""
-    if not enabled:
-        return fn
-    import torch._inductor.config  # here, not at the top: --help and a bad flag need no compiler (1-2 s)
-
-    # on the CPU inductor's exp-based tanh runs 2x its default one (213 against 430 us for 2 x 256 x 256
-    # floats on this project's AVX2 machine), within 2e-7 of torch.tanh; it changes no GPU code
-    torch._inductor.config.cpp.use_decompose_tanh = True
-    # dynamo says, once a run, that it ignores the optimisers' profiler hooks: nothing to act on
-    logging.getLogger("torch._dynamo.variables.ctx_manager").setLevel(logging.ERROR)
-    compiled = torch.compile(fn, dynamic=False, mode="reduce-overhead" if cuda_graphs else None)
-
-    def call(*args):
-        nonlocal compiled
-        try:
-            return compiled(*args)
-        except Exception as e:  # a failure of fn itself raises again from the eager call below
-            if compiled is fn:
-                raise
-            print(f"warning: --compile failed ({type(e).__name__}: {str(e).splitlines()[0][:200]}); "
-                  "running without it", file=sys.stderr)
-            compiled = fn
-            return fn(*args)
-
-    return call
-
-
-# ---------------------------------------------------------------------------------------------
-# Plumbing (TRY NOT TO MODIFY): checkpoints, random states, flags, the run folder
-# ---------------------------------------------------------------------------------------------
-
-
-def save_atomic(obj, path):
-    """torch.save to a temporary file, then rename: a kill during the save keeps the old file."""
-    tmp = f"{path}.tmp"
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path) -> dict:
-    """checkpoint.pt with every tensor on the CPU, whichever device wrote it: the RNG states must be
-    CPU tensors (set_rng_state and .numpy() reject others), and load_state_dict copies the rest to
-    the training device. A GPU run's checkpoint so also resumes on a machine without that GPU."""
-    return torch.load(path, map_location="cpu", weights_only=True)
-
-
-def rng_state(device: torch.device) -> dict:
-    """Python, numpy and torch random states, in types that torch.load(weights_only=True) accepts;
-    on CUDA also the generator of the device in use, and of no other (get_rng_state_all would
-    initialise every GPU of the machine, even under --no-cuda)."""
-    np_state = np.random.get_state()
-    state = {"python": random.getstate(), "numpy_key": torch.from_numpy(np_state[1].copy()),
-             "numpy_rest": list(np_state[2:]), "torch": torch.get_rng_state()}
-    if device.type == "cuda":
-        state["cuda"] = torch.cuda.get_rng_state(device)
-    return state
-
-
-def set_rng_state(state: dict, device: torch.device):
-    """Restore rng_state's states; the CUDA one only on a CUDA run (a CPU run never drew from it)."""
-    random.setstate(state["python"])
-    np.random.set_state(("MT19937", state["numpy_key"].numpy(), *state["numpy_rest"]))
-    torch.set_rng_state(state["torch"])
-    cuda = state.get("cuda")
-    if isinstance(cuda, list):  # older checkpoints: every visible GPU's state, device 0 first ([]: none)
-        cuda = cuda[0] if cuda else None
-    if cuda is not None and device.type == "cuda":
-        torch.cuda.set_rng_state(cuda, device)
-
-
-class NonFiniteFlag:
-    """The first step whose losses were not all finite, kept on the training device: recording costs
-    no host-device synchronisation; `check` reads it (at logging, evaluation and checkpoint steps)."""
-
-    def __init__(self, device):
-        self.step = torch.zeros((), dtype=torch.int64, device=device)  # 0: none so far
-
-    def record(self, step: int, *losses):
-        finite = torch.stack([loss.float() for loss in losses]).isfinite().all()
-        self.step = torch.where(finite | (self.step > 0), self.step, step)
-
-    def check(self):
-        """Stop the run (FloatingPointError, exit status 1) if a loss was ever non-finite."""
-        step = int(self.step)
-        if step:
-            raise FloatingPointError(f"non-finite loss at step {step}")
-
-
-def start_tracking(args: Args, algo: str, run_dir: str):
-    """--track: a Weights & Biases run that mirrors every TensorBoard scalar (sync_tensorboard, so it
-    must start before the SummaryWriter); wandb, an optional dependency, is imported only with --track."""
-    import wandb
-
-    return wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                      config={**asdict(args), "algo": algo}, name=os.path.basename(run_dir), dir=run_dir,
-                      save_code=True)
-
-
-def track_new_videos(tracker, video_dir: str, logged: set):
-    """--track with --capture-video: send the MP4s RecordVideo has finished since the last call."""
-    import wandb
-
-    for name in sorted(os.listdir(video_dir)) if os.path.isdir(video_dir) else []:
-        if name.endswith(".mp4") and name not in logged:
-            tracker.log({"videos/eval": wandb.Video(os.path.join(video_dir, name), format="mp4")})
-            logged.add(name)
-
-
-def risk_parameter(args: Args) -> Optional[float]:
-    """eta of --risk: --risk-param, else the distortion's default (None when neutral)."""
-    return args.risk_param if args.risk_param is not None else RISK_PARAMS.get(args.risk)
-
-
-def check_args(args: Args):
-    positive = ["n_quantiles", "total_timesteps", "buffer_size", "batch_size", "hidden_dim", "n_critics",
-                "eval_freq", "eval_episodes", "log_freq", "checkpoint_freq", "embedding_dim", "n_cosines",
-                "video_freq"]
-    for name in positive:
-        if getattr(args, name) < 1:
-            raise UserError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
-    if args.learning_starts < 0 or args.threads < 0 or args.calibration_episodes < 0:
-        raise UserError("--learning-starts, --threads and --calibration-episodes must not be negative")
-    if not 0.0 <= args.gamma <= 1.0:
-        raise UserError(f"--gamma must lie in [0, 1], got {args.gamma}")
-    if not 0.0 < args.tau <= 1.0:
-        raise UserError(f"--tau must lie in (0, 1], got {args.tau}")
-    for name in ["learning_rate", "kappa", "fpn_learning_rate"]:
-        if not getattr(args, name) > 0:
-            raise UserError(f"--{name.replace('_', '-')} must be positive, got {getattr(args, name)}")
-    if args.alpha < 0:
-        raise UserError(f"--alpha must not be negative, got {args.alpha}")
-    if args.entropy_coef < 0:
-        raise UserError(f"--entropy-coef must not be negative, got {args.entropy_coef}")
-    for name in NOISE_FLAGS:
-        value = getattr(args, name)
-        if not (math.isfinite(value) and value >= 0):
-            raise UserError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {value}")
-    if args.sticky_actions >= 1:
-        raise UserError(f"--sticky-actions is a probability in [0, 1), got {args.sticky_actions}")
-    if args.risk not in ("neutral", *RISK_PARAMS):  # checked here, not by tyro: one line, not a box
-        raise UserError(f"unknown --risk {args.risk!r}: choose neutral, cvar, wang, cpw or power")
-    if args.risk == "neutral" and args.risk_param is not None:
-        raise UserError("--risk-param needs a distortion: --risk cvar, wang, cpw or power")
-    eta = risk_parameter(args)
-    if eta is not None and not math.isfinite(eta):
-        raise UserError(f"--risk-param must be a finite number, got {eta}")
-    if args.risk == "cvar" and not 0 < eta <= 1:
-        raise UserError(f"--risk cvar needs --risk-param in (0, 1] (the share of the lower tail), got {eta}")
-    if args.risk == "cpw" and not CPW_MIN <= eta <= 10:
-        raise UserError(f"--risk cpw needs --risk-param in [{CPW_MIN}, 10] (below {CPW_MIN} its beta is not increasing), got {eta}")
-    if args.track:  # before the run folder exists: a missing optional dependency leaves nothing behind
-        try:
-            import wandb  # noqa: F401
-        except ImportError:
-            raise UserError("--track needs wandb, an optional dependency: pip install -r requirements-track.txt") from None
-    if args.resume and not args.run_name:
-        raise UserError("--resume needs --run-name: the folder to continue")
-
-
-def open_run_dir(args: Args, algo: str) -> str:
-    # the stochastic task and the risk setting, when not the defaults: __rnoise1__sticky0.25__cvar0.25
-    short = {"reward_noise": "rnoise", "action_noise": "anoise", "sticky_actions": "sticky", "obs_noise": "onoise"}
-    parts = [f"{short[name]}{getattr(args, name):g}" for name in NOISE_FLAGS if getattr(args, name)]
-    parts += [] if args.risk == "neutral" else [f"{args.risk}{risk_parameter(args):g}"]
-    setting = "".join(f"__{part}" for part in parts)
-    name = args.run_name or f"{args.env.replace(':', '_').replace('/', '_')}__{algo}__N{args.n_quantiles}__s{args.seed}{setting}__{int(time.time())}"
-    run_dir = os.path.join(args.output_dir, name)
-    try:
-        os.makedirs(run_dir, exist_ok=True)
-        probe = os.path.join(run_dir, ".write_test")
-        with open(probe, "w"):
-            pass
-        os.remove(probe)
-    except OSError as e:
-        raise UserError(f"cannot write the output folder {run_dir!r}: {e.strerror}") from None
-    return run_dir
+@torch.no_grad()
+def critic_distribution(critic, fpn, obs, action):
+    """The critic's Z(s, a) for one (s, a): the staircase at the fractions its FPN proposes (of the
+    critic with the lower Q), atom i of probability tau_{i+1} - tau_i -> (atoms, weights, Q), numpy."""
+    features = critic.state_action_features(obs.unsqueeze(0), action.unsqueeze(0))  # (C, 1, E)
+    taus, _ = fpn(features)  # (C, 1, N+1)
+    quantiles = critic(features, midpoint_fractions(taus))  # (C, 1, N)
+    q = fqf_q_value(taus, quantiles)[:, 0]  # (C,)
+    lower = q.argmin()
+    return quantiles[lower, 0].cpu().numpy(), fraction_widths(taus)[lower, 0].cpu().numpy(), float(q[lower])
+
+
+def target_policy(actor, log_alpha, obs):
+    """The policy the soft Bellman target describes: the stochastic actor -> (action, alpha log pi)."""
+    action, log_prob = actor(obs.unsqueeze(0))
+    return action[0], log_alpha.exp() * log_prob[0]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1069,27 +412,11 @@ def open_run_dir(args: Args, algo: str) -> str:
 
 def train(args: Args) -> dict:
     """One whole run. Returns the final evaluation and where the outputs are."""
-    algo = os.path.basename(__file__)[: -len(".py")]
     check_args(args)
-    run_dir = open_run_dir(args, algo)  # first: a Bullet env prints a banner on stderr, before any later error
-    try:
-        noise = {name: getattr(args, name) for name in NOISE_FLAGS}
-        env = make_env(args.env, **noise)
-        # --capture-video: the evaluation environment also renders frames; its episodes are the same
-        eval_env = make_env(args.env, render_mode="rgb_array" if args.capture_video else None, **noise)
-        if args.capture_video:
-            check_renders(eval_env, args.env)
-    except UserError:
-        with contextlib.suppress(OSError):  # the fresh folder is empty: a rejected run leaves none
-            os.rmdir(run_dir)
-        raise
-
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+    run = Run(args, __file__)  # the run folder, the environments, the seeds, the device
+    if run.summary:
+        return run.summary  # --resume of a finished run
+    env, device = run.env, run.device
 
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     actor = Actor(obs_dim, act_dim, args.hidden_dim).to(device)
@@ -1107,49 +434,17 @@ def train(args: Args) -> dict:
     log_alpha = torch.tensor(math.log(args.alpha) if args.alpha > 0 else -30.0, device=device, requires_grad=True)
     alpha_opt = torch.optim.Adam([log_alpha], lr=args.learning_rate, capturable=capturable)
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
-    risk_param = risk_parameter(args)  # eta of --risk (None when neutral)
 
-    modules = {"actor": actor, "critic": critic, "critic_target": critic_target,
-               "actor_opt": actor_opt, "critic_opt": critic_opt, "rb": rb}
-    modules["alpha_opt"] = alpha_opt
-    modules["fpn"], modules["fpn_opt"] = fpn, fpn_opt
-
-    # TRY NOT TO MODIFY (plumbing): checkpoint and resume of everything in `modules`
-    def save_checkpoint(step, elapsed):
-        state = {key: m.state_dict() for key, m in modules.items()}
-        save_atomic({**state, "log_alpha": log_alpha.detach(), "step": step, "elapsed": elapsed, "rng": rng_state(device)}, ckpt_path)
-
-    ckpt_path = os.path.join(run_dir, "checkpoint.pt")
-    start_step, elapsed = 0, 0.0
-    summary_path = os.path.join(run_dir, "summary.json")
-    if args.resume and os.path.exists(summary_path):
-        with open(summary_path) as f:
-            return json.load(f)  # finished already: nothing to do
-    if args.resume and os.path.exists(ckpt_path):
-        ckpt = load_checkpoint(ckpt_path)
-        for key, m in modules.items():
-            m.load_state_dict(ckpt[key])
-        with torch.no_grad():
-            log_alpha.copy_(ckpt["log_alpha"])
-        start_step, elapsed = ckpt["step"], ckpt["elapsed"]
-        set_rng_state(ckpt["rng"], device)
-
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump({**asdict(args), "risk_param": risk_param, "algo": algo, "device": str(device)}, f, indent=2)
-    tracker = start_tracking(args, algo, run_dir) if args.track else None
-    tracked_videos = set()
-    # purge_step hides TensorBoard events a killed run wrote after its checkpoint
-    writer = SummaryWriter(run_dir, purge_step=start_step + 1 if start_step else None)
-    eval_file, eval_csv, kept_rows = open_resumed_csv(os.path.join(run_dir, "eval.csv"),
-                                                      ["step", "mean_return", "std_return", "wall_time"], start_step)
+    start_step = run.resume(dict(actor=actor, critic=critic, critic_target=critic_target, actor_opt=actor_opt,
+                                 critic_opt=critic_opt, rb=rb, alpha_opt=alpha_opt,
+                                 fpn=fpn, fpn_opt=fpn_opt), log_alpha=log_alpha)
+    run.model = dict(hidden_dim=args.hidden_dim, n_quantiles=args.n_quantiles, n_critics=args.n_critics,
+                     embedding_dim=args.embedding_dim, n_cosines=args.n_cosines, actor=actor, critic=critic, fpn=fpn)  # model.pt: what algos/evaluate.py rebuilds them from
+    writer, nonfinite, risk_param = run.writer, run.nonfinite, run.risk_param
 
     # The update: three plain functions of the method, compiled whole under --compile (on a GPU as
     # CUDA graphs). The batch is sampled outside them; they return device tensors, read only to log.
-    # The loss's pairwise (C, B, N, M) terms are compiled on their own and called from the update as
-    # one opaque op: inlined into its graph, inductor fused the target's computation into their loop
-    # (td3_iqn at N = 100: 17 against 45 steps/s).
-    huber_terms = (torch.compiler.disable(maybe_compile(quantile_huber_terms, True), recursive=False)
-                   if args.compile else quantile_huber_terms)
+    huber_terms = compiled_kernel(quantile_huber_terms, args.compile)
     critic_params, target_params = list(critic.parameters()), list(critic_target.parameters())
     frozen_critic = frozen_view(critic)
 
@@ -1218,11 +513,10 @@ def train(args: Args) -> dict:
         """Polyak averaging theta' <- theta' + tau (theta - theta'), one fused op over all parameters."""
         torch._foreach_lerp_(target_params, critic_params, args.tau)
 
-    # TRY NOT TO MODIFY (plumbing): compiling, the non-finite check, logging
     cuda_graphs = args.compile and device.type == "cuda"
     update_critic, update_actor, update_target = (maybe_compile(fn, args.compile, cuda_graphs)
                                                   for fn in (update_critic, update_actor, update_target))
-    nonfinite = NonFiniteFlag(device)
+
     fractions = None  # the last batch's proposed fractions, for the histogram at each evaluation
 
     def update(step):
@@ -1247,75 +541,9 @@ def train(args: Args) -> dict:
             if args.autotune:
                 writer.add_scalar("losses/alpha_loss", alpha_loss.item(), step)
 
-    @torch.no_grad()
-    def critic_distribution(obs, action):
-        """The critic's Z(s, a) for one (s, a): the staircase at the fractions its FPN proposes (of the
-        critic with the lower Q), atom i of probability tau_{i+1} - tau_i -> (atoms, weights, Q), numpy."""
-        features = critic.state_action_features(obs.unsqueeze(0), action.unsqueeze(0))  # (C, 1, E)
-        taus, _ = fpn(features)  # (C, 1, N+1)
-        quantiles = critic(features, midpoint_fractions(taus))  # (C, 1, N)
-        q = fqf_q_value(taus, quantiles)[:, 0]  # (C,)
-        lower = q.argmin()
-        return quantiles[lower, 0].cpu().numpy(), fraction_widths(taus)[lower, 0].cpu().numpy(), float(q[lower])
-
-    def target_policy(obs):
-        """The policy the soft Bellman target describes: the stochastic actor -> (action, alpha log pi)."""
-        action, log_prob = actor(obs.unsqueeze(0))
-        return action[0], log_alpha.exp() * log_prob[0]
-
-    # TRY NOT TO MODIFY (plumbing): the calibration measure at each evaluation (see the header)
-    calibration_env = make_env(args.env, **noise) if args.calibration_episodes else None
-    calibration_rng = np.random.default_rng([args.seed, 7, start_step])  # its own stream: s0's seeds
-    calibration_file, calibration_csv, _ = (open_resumed_csv(os.path.join(run_dir, "calibration.csv"),
-                                            ["step", "w1", "mean_error", "predicted_q", "return_mean", "return_std", "episodes"],
-                                            start_step) if args.calibration_episodes else (None, None, None))
-
-    def calibrate(step):
-        reset_seed = int(calibration_rng.integers(2**31 - 1))
-        obs, _ = calibration_env.reset(seed=reset_seed)
-        obs = torch.as_tensor(obs, dtype=torch.float32, device=device)
-        with torch.no_grad():
-            first_action = actor.act(obs)
-        atoms, weights, q = critic_distribution(obs, first_action)
-        # the rollouts' torch draws come from a fork of the generator: the training stream is untouched
-        with torch.random.fork_rng(devices=[torch.cuda.current_device()] if device.type == "cuda" else []):
-            torch.manual_seed(reset_seed)
-            returns = calibration_rollouts(calibration_env, first_action.cpu().numpy(), target_policy,
-                                           args.calibration_episodes, reset_seed, args.gamma, device)
-        w1 = wasserstein1(atoms, weights, returns, np.full(len(returns), 1 / len(returns)))
-        calibration_csv.writerow([step, f"{w1:.4f}", f"{q - returns.mean():.4f}", f"{q:.4f}", f"{returns.mean():.4f}",
-                                  f"{returns.std():.4f}", len(returns)])
-        calibration_file.flush()
-        writer.add_scalar("eval/calibration_w1", w1, step)
-        writer.add_scalar("eval/calibration_mean_error", q - returns.mean(), step)
-        fig = calibration_figure(atoms, weights, returns, step)
-        fig.savefig(os.path.join(run_dir, "calibration.png"), dpi=100)
-        writer.add_figure("eval/calibration", fig, step)  # closes the figure
-
-    def save_model(path):
-        def cpu(module):  # a model trained on a GPU loads on a machine without one
-            return {k: v.detach().cpu() for k, v in module.state_dict().items()}
-
-        save_atomic({
-            "algo": algo, "env": args.env, "obs_dim": obs_dim, "act_dim": act_dim, "hidden_dim": args.hidden_dim,
-            "n_quantiles": args.n_quantiles, "n_critics": args.n_critics,
-            "embedding_dim": args.embedding_dim, "n_cosines": args.n_cosines,
-            "action_low": env.action_space.low.tolist(), "action_high": env.action_space.high.tolist(),
-            "actor": cpu(actor), "critic": cpu(critic), "fpn": cpu(fpn),
-        }, path)
-
-    # a resumed run starts a new episode: the simulator's state is not in the checkpoint
-    eval_env.reset(seed=args.seed + 10_000 + start_step)
-    if args.capture_video:  # wrapped after the seeded reset: its episode k is the (k mod eval_episodes)-th of an evaluation
-        every = args.eval_episodes * args.video_freq
-        eval_env = gym.wrappers.RecordVideo(eval_env, os.path.join(run_dir, "videos"),
-                                            episode_trigger=lambda episode: episode % every == 0)
-    obs, _ = env.reset(seed=args.seed + start_step)
-    last_eval = (float(kept_rows[-1][1]), float(kept_rows[-1][2])) if kept_rows else (float("nan"), float("nan"))
-    start = time.time() - elapsed
-    bar = tqdm(total=args.total_timesteps, initial=start_step, unit="step", dynamic_ncols=True,
-               disable=not (args.progress and sys.stderr.isatty()))
-    try:
+    calibrate = Calibration(run, actor, partial(critic_distribution, critic, fpn), partial(target_policy, actor, log_alpha))
+    obs = run.start()
+    with run:  # every output is closed, and kept, however the loop ends
         for step in range(start_step + 1, args.total_timesteps + 1):
             if step <= args.learning_starts:
                 action = np.random.uniform(-1.0, 1.0, act_dim).astype(np.float32)
@@ -1328,76 +556,20 @@ def train(args: Args) -> dict:
             rb.add(obs, action, reward, next_obs, terminated)
             obs = next_obs
             if terminated or truncated:
-                writer.add_scalar("charts/episodic_return", info["episode"]["r"], step)
-                writer.add_scalar("charts/episodic_length", info["episode"]["l"], step)
+                run.log_episode(step, info)
                 obs, _ = env.reset()
 
             if step > args.learning_starts:
                 update(step)
 
-            if step % args.eval_freq == 0 or step == args.total_timesteps:
-                nonfinite.check()  # a non-finite update must not reach model.pt or the checkpoint
-                if args.capture_video:
-                    eval_env.name_prefix = f"eval-step{step}"  # RecordVideo names the file when the episode starts
-                last_eval = evaluate(actor, eval_env, args.eval_episodes, device)
-                eval_csv.writerow([step, f"{last_eval[0]:.4f}", f"{last_eval[1]:.4f}", f"{time.time() - start:.2f}"])
-                eval_file.flush()
-                writer.add_scalar("eval/mean_return", last_eval[0], step)
-                writer.add_scalar("eval/std_return", last_eval[1], step)
-                if args.calibration_episodes:
-                    calibrate(step)
+            if run.evaluation_due(step):
+                run.evaluate(step, actor)  # eval.csv, TensorBoard, model.pt
+                calibrate(step)  # calibration.csv (--calibration-episodes)
                 if fractions is not None and fractions.numel():
                     writer.add_histogram("values/fractions", fractions.cpu(), step)
-                save_model(os.path.join(run_dir, "model.pt"))
-                if tracker is not None and args.capture_video:
-                    track_new_videos(tracker, os.path.join(run_dir, "videos"), tracked_videos)
-                bar.set_postfix(eval=f"{last_eval[0]:.1f}")
-            if step % args.log_freq == 0:
-                writer.add_scalar("charts/SPS", step / (time.time() - start), step)
-            if step % args.checkpoint_freq == 0 and step < args.total_timesteps:
-                nonfinite.check()  # a non-finite update must not reach model.pt or the checkpoint
-                save_checkpoint(step, time.time() - start)
-            bar.update(1)
-    finally:
-        bar.close()
-        writer.close()
-        eval_file.close()
-        env.close()
-        eval_env.close()  # RecordVideo writes its last video here
-        if calibration_env is not None:
-            calibration_env.close()
-            calibration_file.close()
-        if tracker is not None:
-            if args.capture_video:
-                track_new_videos(tracker, os.path.join(run_dir, "videos"), tracked_videos)
-            tracker.finish()
-    summary = {"final_mean_return": last_eval[0], "final_std_return": last_eval[1], "run_dir": run_dir,
-               "steps": args.total_timesteps, "wall_time": time.time() - start, "algo": algo, "env": args.env,
-               "n_quantiles": args.n_quantiles, "seed": args.seed}
-    with open(summary_path, "w") as f:
-        json.dump(summary, f, indent=2)
-    if os.path.exists(ckpt_path):
-        os.remove(ckpt_path)  # finished: model.pt and the logs are what stays (a full buffer is GBs)
-    return summary
-
-
-def main():
-    args = tyro.cli(Args)
-    try:
-        result = train(args)
-    except UserError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
-    except FloatingPointError as e:
-        print(f"error: {e}; the outputs written so far are kept", file=sys.stderr)
-        sys.exit(1)
-    except KeyboardInterrupt:
-        print("interrupted: the outputs written so far are kept; --resume continues from the last checkpoint",
-              file=sys.stderr)
-        sys.exit(130)
-    print(f"final evaluation: {result['final_mean_return']:.2f} +- {result['final_std_return']:.2f}; "
-          f"outputs in {result['run_dir']}")
+            run.end_step(step)  # steps/s, checkpoint.pt every --checkpoint-freq, the progress bar
+    return run.finish()
 
 
 if __name__ == "__main__":
-    main()
+    main(train, Args)
