@@ -12,6 +12,10 @@ def maybe_compile(fn, enabled: bool, cuda_graphs: bool = False):
     import torch
     import torch._inductor.config  # here, not at the top: --help and a bad flag need no compiler (1-2 s)
 
+    from utils.risk import keep_bisection_eager
+
+    keep_bisection_eager()
+
     # on the CPU inductor's exp-based tanh runs 2x its default one (213 against 430 us for 2 x 256 x 256
     # floats on this project's AVX2 machine), within 2e-7 of torch.tanh; it changes no GPU code
     torch._inductor.config.cpp.use_decompose_tanh = True

@@ -62,9 +62,6 @@ def distortion_inverse(u: torch.Tensor, risk: str, eta: float) -> torch.Tensor:
     return cpw_inverse(u, eta)
 
 
-# compiled (FQF's actor update weighs the proposed fractions), the 48 halvings unroll into a graph
-# that takes minutes to compile: eager (a graph break)
-@torch.compiler.disable
 def cpw_inverse(u: torch.Tensor, eta: float) -> torch.Tensor:
     """G(u) for cpw: the t in [0, 1] with beta(t) = u, by bisection (beta is increasing), in float64."""
     target = u.double()
@@ -75,6 +72,16 @@ def cpw_inverse(u: torch.Tensor, eta: float) -> torch.Tensor:
         lo, hi = torch.where(below, mid, lo), torch.where(below, hi, mid)
     t = torch.where(target <= 0, 0.0, torch.where(target >= 1, 1.0, (lo + hi) / 2))
     return t.to(u.dtype)
+
+
+def keep_bisection_eager():
+    """Under --compile (utils.compile calls this), cpw_inverse stays eager, a graph break: compiled
+    (FQF's actor update weighs the proposed fractions) its 48 halvings unroll into a graph that
+    takes minutes to compile. Not a decorator: that would import the compiler in every script's
+    start, --help included (1.5 s)."""
+    global cpw_inverse
+    if not hasattr(cpw_inverse, "_torchdynamo_disable"):
+        cpw_inverse = torch.compiler.disable(cpw_inverse)
 
 
 def staircase_weights(taus: torch.Tensor, risk: str, eta: float) -> torch.Tensor:
