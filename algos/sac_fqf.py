@@ -541,7 +541,8 @@ def train(args: Args) -> dict:
             if args.autotune:
                 writer.add_scalar("losses/alpha_loss", alpha_loss.item(), step)
 
-    calibrate = Calibration(run, actor, partial(critic_distribution, critic, fpn), partial(target_policy, actor, log_alpha))
+    calibrate = Calibration(run, actor, partial(critic_distribution, critic, fpn),
+                            partial(target_policy, actor, log_alpha))
     obs = run.start()
     with run:  # every output is closed, and kept, however the loop ends
         for step in range(start_step + 1, args.total_timesteps + 1):

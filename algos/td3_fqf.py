@@ -390,10 +390,10 @@ def critic_distribution(critic, fpn, obs, action):
     return quantiles[lower, 0].cpu().numpy(), fraction_widths(taus)[lower, 0].cpu().numpy(), float(q[lower])
 
 
-def target_policy(actor, policy_noise, noise_clip, obs):
-    """The policy the Bellman target describes: the actor plus clipped target-policy smoothing
-    noise -> (action, 0: no entropy term)."""
-    action = actor(obs)
+def target_policy(actor_target, policy_noise, noise_clip, obs):
+    """The policy the Bellman target describes, a' = clip(mu'(s') + clip(eps)): the target actor plus
+    clipped target-policy smoothing noise -> (action, 0: no entropy term)."""
+    action = actor_target(obs)
     noise = (torch.randn(action.shape, device=action.device) * policy_noise).clamp(-noise_clip, noise_clip)
     return (action + noise).clamp(-1.0, 1.0), 0.0
 
@@ -528,7 +528,9 @@ def train(args: Args) -> dict:
             writer.add_scalar("values/fraction_entropy", entropy.item(), step)
             writer.add_scalar("values/fraction_tv_from_uniform", spread.item(), step)
 
-    calibrate = Calibration(run, actor, partial(critic_distribution, critic, fpn), partial(target_policy, actor, args.policy_noise, args.noise_clip))
+    # a0 from the evaluated (online) actor, then the target actor, as the Bellman target follows it
+    calibrate = Calibration(run, actor, partial(critic_distribution, critic, fpn),
+                            partial(target_policy, actor_target, args.policy_noise, args.noise_clip))
     obs = run.start()
     with run:  # every output is closed, and kept, however the loop ends
         for step in range(start_step + 1, args.total_timesteps + 1):

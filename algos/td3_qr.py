@@ -236,10 +236,10 @@ def critic_distribution(critic, obs, action):
     return atoms, np.full(len(atoms), 1 / len(atoms)), float(atoms.mean())
 
 
-def target_policy(actor, policy_noise, noise_clip, obs):
-    """The policy the Bellman target describes: the actor plus clipped target-policy smoothing
-    noise -> (action, 0: no entropy term)."""
-    action = actor(obs)
+def target_policy(actor_target, policy_noise, noise_clip, obs):
+    """The policy the Bellman target describes, a' = clip(mu'(s') + clip(eps)): the target actor plus
+    clipped target-policy smoothing noise -> (action, 0: no entropy term)."""
+    action = actor_target(obs)
     noise = (torch.randn(action.shape, device=action.device) * policy_noise).clamp(-noise_clip, noise_clip)
     return (action + noise).clamp(-1.0, 1.0), 0.0
 
@@ -344,7 +344,9 @@ def train(args: Args) -> dict:
                 writer.add_scalar("losses/actor_loss", actor_loss.item(), step)
             writer.add_scalar("values/q_mean", q_mean.item(), step)
 
-    calibrate = Calibration(run, actor, partial(critic_distribution, critic), partial(target_policy, actor, args.policy_noise, args.noise_clip))
+    # a0 from the evaluated (online) actor, then the target actor, as the Bellman target follows it
+    calibrate = Calibration(run, actor, partial(critic_distribution, critic),
+                            partial(target_policy, actor_target, args.policy_noise, args.noise_clip))
     obs = run.start()
     with run:  # every output is closed, and kept, however the loop ends
         for step in range(start_step + 1, args.total_timesteps + 1):
