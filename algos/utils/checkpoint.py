@@ -64,3 +64,16 @@ def open_resumed_csv(path: str, header: list, start_step: int):
     writer.writerows([header, *kept])
     file.flush()
     return file, writer, kept
+
+
+def set_capturable(optimizer, capturable: bool):
+    """The optimiser as this run needs it after load_state_dict, which copies the *saved* param
+    groups' `capturable` (a GPU run's True onto a CPU-eager run, whose first step then raises; a
+    CPU run's False onto a GPU run, silently): every group's flag set to `capturable`, and each
+    state's `step` moved to where that flag wants it (the parameter's device, or the CPU)."""
+    for group in optimizer.param_groups:
+        group["capturable"] = capturable
+        for p in group["params"]:
+            state = optimizer.state.get(p, {})
+            if torch.is_tensor(state.get("step")):
+                state["step"] = state["step"].to(device=p.device if capturable else "cpu", dtype=torch.float32)

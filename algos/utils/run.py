@@ -38,7 +38,8 @@ from tqdm import tqdm
 
 from tasks.stochastic import NOISE_FLAGS
 from utils import checks
-from utils.checkpoint import cpu_state, load_checkpoint, open_resumed_csv, rng_state, save_atomic, set_rng_state
+from utils.checkpoint import (cpu_state, load_checkpoint, open_resumed_csv, rng_state, save_atomic, set_capturable,
+                              set_rng_state)
 from utils.checks import UserError
 from utils.envs import check_renders, evaluate, make_env
 from utils.naming import run_name
@@ -211,7 +212,10 @@ class Run:
         if args.resume and os.path.exists(self.checkpoint_path):
             ckpt = load_checkpoint(self.checkpoint_path)
             for key, m in modules.items():
+                capturable = [g.get("capturable") for g in getattr(m, "param_groups", [])]  # this run's
                 m.load_state_dict(ckpt[key])
+                if capturable:  # an optimiser: as this run built it, whichever device saved it
+                    set_capturable(m, bool(capturable[0]))
             with torch.no_grad():
                 for key, t in tensors.items():
                     t.copy_(ckpt[key])
