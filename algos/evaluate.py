@@ -5,11 +5,13 @@
 
 RUN is a run folder (it holds model.pt and config.json) or a model.pt. The actor is rebuilt with
 the `Actor` class of the script that trained it (model.pt names it: "algo"), imported from
-algos/<algo>.py, so no network is copied here; the environment is that script's `make_env`, the
-actions its `actor.act` and `to_env_action`, the episodes those of its `evaluate` (deterministic,
-until terminated or truncated). The environment id is config.json's when the folder has one, else
-model.pt's; a run of a stochastic task (--reward-noise, --action-noise, --sticky-actions, --obs-noise)
-is evaluated on the same noisy task, its noise seeded as the run's evaluations were.
+algos/<algo>.py, so no network is copied here; the environment is the scripts' `make_env`, the
+actions the actor's `act` and `to_env_action`, the episodes those of the scripts' `evaluate`
+(deterministic, until terminated or truncated), all three from utils/envs.py, which every script
+runs. The environment id is config.json's when the folder has one, else model.pt's; a run of a
+stochastic task (tasks/stochastic.py's NOISE_FLAGS: --reward-noise, --action-noise,
+--sticky-actions, --obs-noise) is evaluated on the same noisy task, its noise seeded as the run's
+evaluations were.
 
 Seeds: the script's train() resets its evaluation environment once, with seed + 10000, before
 training, and then evaluates with unseeded resets. This script does the same with --seed S (reset
@@ -21,8 +23,8 @@ last row holds (computed on the CPU; a GPU-trained run's eval.csv came from GPU 
 
 Video: --video DIR writes one MP4 per episode (<algo>-episode-<i>.mp4, one frame after the reset
 and one per step) with gymnasium's RecordVideo on an environment made with render_mode="rgb_array"
-(PyBullet renders with its CPU renderer, headless), which the script's make_env passes to gym.make:
-the recorded environment is the one the script trains on, with its checks and wrapper. RecordVideo
+(PyBullet renders with its CPU renderer, headless), which utils.envs.make_env passes to gym.make:
+the recorded environment is the one the script trains on, with its checks and wrappers. RecordVideo
 writes with moviepy, which writes through imageio-ffmpeg: its PyPI wheel carries a static ffmpeg
 binary, so no system ffmpeg is needed
 (requirements.txt pins moviepy 2.2.1, the release gymnasium 1.4's RecordVideo is written against;
@@ -43,6 +45,11 @@ import warnings
 from pathlib import Path
 
 ALGOS_DIR = Path(__file__).resolve().parent
+if str(ALGOS_DIR) not in sys.path:  # tasks/ and utils/, and the scripts' own imports of them, however
+    sys.path.insert(0, str(ALGOS_DIR))  # this file is loaded (bench/risk_choice.py loads it by path)
+
+from tasks.stochastic import NOISE_FLAGS  # noqa: E402
+
 EVAL_SEED_OFFSET = 10_000  # train(): eval_env.reset(seed=args.seed + 10_000 + start_step)
 DEFAULT_RUN_SEED = 1  # the scripts' Args.seed
 MODEL_KEYS = ["algo", "env", "obs_dim", "act_dim", "hidden_dim", "actor"]
@@ -116,35 +123,42 @@ def load_model(model_path: Path) -> dict:
 
 
 def load_script(algo):
-    """algos/<algo>.py as a module (its run is under __main__, so importing it trains nothing)."""
+    """algos/<algo>.py as a module (its run is under __main__, so importing it trains nothing), with
+    the algos folder on sys.path: the scripts import utils.* and tasks.* from it."""
     path = ALGOS_DIR / f"{algo}.py"
     if not isinstance(algo, str) or not re.fullmatch(r"[a-z0-9_]+", algo) or algo == "evaluate" or not path.is_file():
         known = sorted(p.stem for p in ALGOS_DIR.glob("*.py") if p.stem != "evaluate")
         raise UserError(f"unknown algorithm {algo!r} in model.pt: no algos/{algo}.py (known: {', '.join(known)})")
+    if str(ALGOS_DIR) not in sys.path:
+        sys.path.insert(0, str(ALGOS_DIR))
     spec = importlib.util.spec_from_file_location(f"algos_{algo}", path)
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # dataclasses look their module up here
     spec.loader.exec_module(module)
-    for name in ["Actor", "make_env", "to_env_action"]:
-        if not hasattr(module, name):
-            raise UserError(f"algos/{algo}.py has no {name}: it is not one of the training scripts")
+    if not hasattr(module, "Actor"):
+        raise UserError(f"algos/{algo}.py has no Actor: it is not one of the training scripts")
     return module
 
 
-def make_env(script, env_id: str, video_dir, config=None):
-    """The script's make_env, with the run's stochastic-task flags (config.json's --reward-noise, ...);
-    with a video folder it renders rgb_array frames."""
-    noise = {name: (config or {}).get(name, 0.0) for name in getattr(script, "NOISE_FLAGS", ())}
+def make_env(env_id: str, video_dir, config=None):
+    """utils.envs.make_env, the scripts' own, with the run's stochastic-task flags (NOISE_FLAGS'
+    values in config.json: --reward-noise, ...); with a video folder it renders rgb_array frames."""
+    from utils.checks import UserError as ScriptError
+    from utils.envs import make_env as make_script_env
+
+    noise = {name: (config or {}).get(name, 0.0) for name in NOISE_FLAGS}
     try:
-        return script.make_env(env_id, render_mode=None if video_dir is None else "rgb_array", **noise)
-    except script.UserError as e:
+        return make_script_env(env_id, render_mode=None if video_dir is None else "rgb_array", **noise)
+    except ScriptError as e:
         raise UserError(str(e)) from None
 
 
-def run_episodes(script, actor, env, episodes: int, seed: int, device, video_dir=None, algo=""):
+def run_episodes(actor, env, episodes: int, seed: int, device, video_dir=None, algo=""):
     """[(return, length)] of `episodes` deterministic episodes after one reset with seed + 10000."""
     import gymnasium as gym
     import torch
+
+    from utils.envs import to_env_action
 
     env.reset(seed=seed + EVAL_SEED_OFFSET)  # train()'s one seeded reset, then unseeded ones
     if video_dir is not None:
@@ -158,7 +172,7 @@ def run_episodes(script, actor, env, episodes: int, seed: int, device, video_dir
             while not done:
                 with torch.no_grad():
                     action = actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)).cpu().numpy()
-                obs, reward, terminated, truncated, _ = env.step(script.to_env_action(action, env.action_space))
+                obs, reward, terminated, truncated, _ = env.step(to_env_action(action, env.action_space))
                 total += float(reward)
                 length += 1
                 done = terminated or truncated
@@ -195,12 +209,12 @@ def main(argv=None) -> int:
         actor.to(device).eval()
 
         video_dir = Path(args.video) if args.video else None
-        env = make_env(script, env_id, video_dir, config)
+        env = make_env(env_id, video_dir, config)
         if env.observation_space.shape != (model["obs_dim"],) or env.action_space.shape != (model["act_dim"],):
             env.close()
             raise UserError(f"{env_id} has observations {env.observation_space.shape} and actions "
                             f"{env.action_space.shape}; the model was trained on {model['obs_dim']} and {model['act_dim']}")
-        results = run_episodes(script, actor, env, args.episodes, seed, device, video_dir, algo)
+        results = run_episodes(actor, env, args.episodes, seed, device, video_dir, algo)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

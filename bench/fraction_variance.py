@@ -1,6 +1,6 @@
-"""How noisy is the IQN critic's gradient under each --fraction-sampling scheme?
+"""The variance the fractions of each --fraction-sampling scheme give the IQN critic's gradient.
 
-    python bench/fraction_variance.py [--n-quantiles "7 51 100"] [--draws 200] [--script sac_iqn]
+    python bench/fraction_variance.py [--n-quantiles "7 51 100"] [--draws 200] [--script sac_iqn] [--batch-seed 1]
 
 The question of issue 11: with one set of fractions shared by the batch, the rows' errors are
 correlated and the batch average no longer reduces them. The check:
@@ -13,7 +13,11 @@ correlated and the batch average no longer reduces them. The check:
 3. the variance of that gradient (the trace of its covariance over the draws: the sum over all
    weights of their variance) per scheme, relative to per-row IQN's. Data and weights are the same
    for every scheme: only the fractions vary.
-Prints a Markdown table. tests/test_fractions.py runs the same check on a small critic.
+So the ratios are the fractions' share of the gradient's variance alone, from one fixed batch: the
+variance a minibatch adds during training, which every scheme has alike, is not in them, and they
+move with the batch drawn (--batch-seed). A review that re-ran the defaults with other batches
+found pool 0.97-1.01x at N = 7 and 1.04-1.43x at N = 51, shared 65-81x.
+Prints a Markdown table. tests/test_fraction_schemes.py runs the same check on a small critic.
 """
 
 import argparse
@@ -24,12 +28,18 @@ import sys
 import torch
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ALGOS_DIR = os.path.join(ROOT, "algos")
 SCHEMES = ["per-row", "pool", "shared"]
 
 
 def load_script(name: str):
-    spec = importlib.util.spec_from_file_location(name, os.path.join(ROOT, "algos", f"{name}.py"))
+    """algos/<name>.py as a module, with the algos folder on sys.path: the scripts import utils.* and
+    tasks.* from it."""
+    if ALGOS_DIR not in sys.path:
+        sys.path.insert(0, ALGOS_DIR)
+    spec = importlib.util.spec_from_file_location(f"algos_{name}", os.path.join(ALGOS_DIR, f"{name}.py"))
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up here
     spec.loader.exec_module(module)
     return module
 
@@ -57,7 +67,8 @@ def fitted_critic(m, obs_dim=8, act_dim=2, hidden=256, embedding=256, fit_steps=
 
 
 def gradient_variance(m, critic, scheme, n, draws=200, batch=256, pool_size=128, obs_dim=8, act_dim=2, seed=1):
-    """Trace of the covariance, over `draws` draws of the fractions, of the critic loss's gradient."""
+    """Trace of the covariance, over `draws` draws of the fractions, of the critic loss's gradient on
+    one fixed batch (drawn from `seed`, as are the fractions): the fractions' share of its variance."""
     torch.manual_seed(seed)
     obs, actions = torch.randn(batch, obs_dim), torch.rand(batch, act_dim) * 2 - 1
     grads = []
@@ -81,23 +92,30 @@ def main():
     p.add_argument("--draws", type=int, default=200)
     p.add_argument("--fit-steps", type=int, default=300)
     p.add_argument("--pool", type=int, default=128)
+    p.add_argument("--batch-seed", type=int, default=1,
+                   help="seed of the one fixed batch (and of the fractions' draws); the ratios move with it")
     args = p.parse_args()
     m = load_script(args.script)
     critic = fitted_critic(m, fit_steps=args.fit_steps)
     ns = [int(n) for n in args.n_quantiles.split()]
     table = {}
     for n in ns:
-        exact = gradient_variance(m, critic, "per-row", n, args.draws, pool_size=args.pool)
+        exact = gradient_variance(m, critic, "per-row", n, args.draws, pool_size=args.pool, seed=args.batch_seed)
         for scheme in SCHEMES:
-            v = exact if scheme == "per-row" else gradient_variance(m, critic, scheme, n, args.draws, pool_size=args.pool)
+            v = exact if scheme == "per-row" else gradient_variance(m, critic, scheme, n, args.draws, pool_size=args.pool,
+                                                                    seed=args.batch_seed)
             table[(scheme, n)] = v / exact
-            print(f"{scheme} N={n}: {v:.4g} ({v / exact:.2f}x per-row)", file=sys.stderr, flush=True)
-    print(f"Critic-gradient variance relative to per-row IQN ({args.script}'s critic, 2 x 256, E = 256, "
-          f"B = 256, {args.draws} draws, pool P = {args.pool})\n")
+            print(f"{scheme} N={n}: fractions' variance {v:.4g} ({v / exact:.2f}x per-row)", file=sys.stderr, flush=True)
+    print(f"The fractions' share of the critic gradient's variance, on one fixed batch (batch seed "
+          f"{args.batch_seed}), relative to per-row IQN's ({args.script}'s critic, 2 x 256, E = 256, B = 256, "
+          f"{args.draws} draws of the fractions, pool P = {args.pool})\n")
     print("| --fraction-sampling | " + " | ".join(f"N = {n}" for n in ns) + " |")
     print("|---|" + "---|" * len(ns))
     for scheme in SCHEMES:
         print(f"| {scheme} | " + " | ".join(f"{table[(scheme, n)]:.2f}" for n in ns) + " |")
+    print("\nOnly the fractions are redrawn (the batch and the weights stay fixed): the variance the minibatch "
+          "adds in training, the same for every scheme, is not in these ratios, and they move with the batch "
+          "(--batch-seed).")
 
 
 if __name__ == "__main__":

@@ -37,6 +37,8 @@ class UserError(Exception):
 
 
 def load_evaluate():
+    """algos/evaluate.py, whose load_model and load_script this uses; loading it puts the algos folder
+    on sys.path (the scripts, and critic_risk_values, import utils.* from it)."""
     spec = importlib.util.spec_from_file_location("algos_evaluate", ROOT / "algos" / "evaluate.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module
@@ -74,6 +76,7 @@ def critic_risk_values(script, model: dict, config: dict) -> tuple:
     the fractions its FPN proposes). Where the actor sits on one side and its critic ranks the other
     first, the critic knew and the actor did not move."""
     import torch
+    from utils.risk import distortion, staircase_weights  # the scripts' own (algos/utils/risk.py)
 
     risk, eta = config.get("risk", "neutral"), config.get("risk_param")
     obs, actions = torch.ones(2, model["obs_dim"]), torch.tensor([[-1.0], [1.0]])  # x = 0, x = 1
@@ -84,7 +87,7 @@ def critic_risk_values(script, model: dict, config: dict) -> tuple:
                                             model["n_quantiles"], model["n_critics"])
             critic.load_state_dict(model["critic"])
             edges = torch.linspace(0, 1, model["n_quantiles"] + 1)
-            weights = None if risk == "neutral" else script.staircase_weights(edges, risk, eta)
+            weights = None if risk == "neutral" else staircase_weights(edges, risk, eta)
             q = script.risk_q_value(critic(obs, actions), weights)  # (C, 2)
         else:
             critic = script.ImplicitQuantileCritics(model["obs_dim"], model["act_dim"], model["hidden_dim"],
@@ -92,7 +95,7 @@ def critic_risk_values(script, model: dict, config: dict) -> tuple:
             critic.load_state_dict(model["critic"])
             if strategy == "iqn":
                 grid = (torch.arange(1000) + 0.5) / 1000
-                q = critic(obs, actions, script.distortion(grid, risk, eta)).mean(-1)  # (C, 2)
+                q = critic(obs, actions, distortion(grid, risk, eta)).mean(-1)  # (C, 2)
             else:
                 fpn = script.FractionProposals(model["embedding_dim"], model["n_quantiles"], model["n_critics"])
                 fpn.load_state_dict(model["fpn"])

@@ -7,6 +7,7 @@ tests/slurm/start_slurm.sh (root and Debian's slurm-wlm and munge), and skips wh
 """
 
 import csv
+import importlib
 import json
 import os
 import shutil
@@ -448,45 +449,64 @@ def test_slurm_array_runs_the_sweep_and_requeued_tasks_resume(slurm, tmp_path):
 
 @pytest.fixture(scope="module")
 def plot_module():
+    """bench/plot.py, the entry point: main, UserError."""
     return load_bench("plot")
 
 
-def fake_group(plot_module, env, algo, n, finals, first=0.0, best=None):
+@pytest.fixture(scope="module")
+def plot_runs(plot_module):
+    """bench/plot_runs.py (reading the runs), the module bench/plot.py imports."""
+    return importlib.import_module("plot_runs")
+
+
+@pytest.fixture(scope="module")
+def plot_stats(plot_module):
+    """bench/plot_stats.py (the statistics, rliable's), the module bench/plot.py imports."""
+    return importlib.import_module("plot_stats")
+
+
+@pytest.fixture(scope="module")
+def plot_figures(plot_module):
+    """bench/plot_figures.py (matplotlib), the module bench/plot.py imports."""
+    return importlib.import_module("plot_figures")
+
+
+def fake_group(plot_runs, env, algo, n, finals, first=0.0, best=None):
     """RunResult per seed: evaluations first, best (seed 1) or final, then five that average to final."""
     runs = []
     for seed, final in enumerate(finals, start=1):
         peak = best if best is not None and seed == 1 else final
         returns = np.array([first, peak, final - 1.0, final + 1.0, final, final - 2.0, final + 2.0])
-        runs.append(plot_module.RunResult(env, algo, n, seed, Path("."), steps=np.arange(1, 8) * 1000,
-                                          returns=returns, summary={}))
+        runs.append(plot_runs.RunResult(env, algo, n, seed, Path("."), steps=np.arange(1, 8) * 1000,
+                                        returns=returns, summary={}))
     return runs
 
 
-def test_iqm_of_known_scores(plot_module):
+def test_iqm_of_known_scores(plot_stats):
     scores = {("sac_qr", 7): np.array([[1.0], [2.0], [3.0], [4.0], [5.0], [6.0], [7.0], [100.0]])}
-    point, low, high = plot_module.iqm_estimates(scores, reps=200)[("sac_qr", 7)]
+    point, low, high = plot_stats.iqm_estimates(scores, reps=200)[("sac_qr", 7)]
     assert point == pytest.approx(4.5)  # the middle half, 3 4 5 6: the outlier 100 is trimmed away
     assert low <= point <= high < 100
 
 
-def test_iqm_interval_shrinks_with_more_seeds(plot_module):
+def test_iqm_interval_shrinks_with_more_seeds(plot_stats):
     # the same five scores, seen once, 4 and 20 times: the same IQM, known better each time
     scores, key, widths = np.array([80.0, 90.0, 100.0, 110.0, 120.0]), ("td3_qr", 7), []
     for copies in [1, 4, 20]:
-        point, low, high = plot_module.iqm_estimates({key: np.tile(scores, copies).reshape(-1, 1)}, reps=500)[key]
+        point, low, high = plot_stats.iqm_estimates({key: np.tile(scores, copies).reshape(-1, 1)}, reps=500)[key]
         assert point == pytest.approx(100.0) and low < 100.0 < high
         widths.append(high - low)
     assert widths[0] > widths[1] > widths[2]
     assert widths[2] < widths[0] / 3  # about 1/sqrt(20) of it
 
 
-def test_a_dominating_strategy_has_probability_of_improvement_near_1(plot_module):
+def test_a_dominating_strategy_has_probability_of_improvement_near_1(plot_stats):
     rng = np.random.default_rng(1)
     scores = {("td3_qr", 7): rng.normal(0.0, 1.0, (10, 1)), ("td3_iqn", 7): rng.normal(0.0, 1.0, (10, 1)),
               ("td3_fqf", 7): rng.normal(10.0, 1.0, (10, 1))}
-    pairs = {name: xy for _, _, name, xy in plot_module.strategy_pairs(scores)}
+    pairs = {name: xy for _, _, name, xy in plot_stats.strategy_pairs(scores)}
     assert set(pairs) == {"td3_qr,td3_iqn", "td3_qr,td3_fqf", "td3_iqn,td3_fqf"}
-    estimates = plot_module.improvement_estimates(pairs, reps=300)
+    estimates = plot_stats.improvement_estimates(pairs, reps=300)
     for name in ["td3_qr,td3_fqf", "td3_iqn,td3_fqf"]:  # X never beats the dominating fqf
         point, low, high = estimates[name]
         assert point == pytest.approx(0.0) and high < 0.05
@@ -494,34 +514,34 @@ def test_a_dominating_strategy_has_probability_of_improvement_near_1(plot_module
     assert low < 0.5 < high
 
 
-def test_intervals_are_seeded_entry_by_entry(plot_module):
+def test_intervals_are_seeded_entry_by_entry(plot_stats):
     # the same data, the same interval, whatever NumPy's global generator did before (rliable draws
     # from it: unseeded, every --plot gave other intervals), and whatever other entries are there
     # (adding a run folder of another algorithm or environment leaves this one's interval as it was)
     rng = np.random.default_rng(5)
     a, b = rng.normal(size=(5, 1)), rng.normal(size=(5, 1))
-    alone = plot_module.iqm_estimates({"a": a}, reps=200)
+    alone = plot_stats.iqm_estimates({"a": a}, reps=200)
     np.random.rand(7)
-    assert plot_module.iqm_estimates({"a": a}, reps=200) == alone
-    assert plot_module.iqm_estimates({"b": b, "a": a}, reps=200)["a"] == alone["a"]
-    pair = plot_module.improvement_estimates({"a,b": (a, b)}, reps=200)
-    assert plot_module.improvement_estimates({"b,a": (b, a), "a,b": (a, b)}, reps=200)["a,b"] == pair["a,b"]
+    assert plot_stats.iqm_estimates({"a": a}, reps=200) == alone
+    assert plot_stats.iqm_estimates({"b": b, "a": a}, reps=200)["a"] == alone["a"]
+    pair = plot_stats.improvement_estimates({"a,b": (a, b)}, reps=200)
+    assert plot_stats.improvement_estimates({"b,a": (b, a), "a,b": (a, b)}, reps=200)["a,b"] == pair["a,b"]
 
 
-def test_profile_function_is_rliables(plot_module):
+def test_profile_function_is_rliables(plot_stats):
     from rliable import library as rly
 
     scores, taus = np.random.default_rng(2).normal(0.0, 1.0, (7, 3)), np.linspace(-3, 3, 25)
-    np.testing.assert_allclose(plot_module.score_distribution(scores, taus), rly.score_distributions(scores, taus))
+    np.testing.assert_allclose(plot_stats.score_distribution(scores, taus), rly.score_distributions(scores, taus))
 
 
-def test_scores_across_environments_are_min_max_normalised(plot_module):
+def test_scores_across_environments_are_min_max_normalised(plot_runs, plot_stats):
     groups = {}
     for env, scale in [("A-v0", 1.0), ("B-v0", 100.0)]:
         for algo, finals in [("td3_qr", [2.0, 4.0]), ("td3_fqf", [6.0, 8.0])]:
-            groups[env, algo, 7] = fake_group(plot_module, env, algo, 7, [scale * f for f in finals],
+            groups[env, algo, 7] = fake_group(plot_runs, env, algo, 7, [scale * f for f in finals],
                                               first=scale * 0.0, best=scale * 10.0)
-    matrices, normalisers = plot_module.score_matrices(groups, last_evals=5)
+    matrices, normalisers = plot_stats.score_matrices(groups, last_evals=5)
     assert normalisers == {"A-v0": (0.0, 10.0), "B-v0": (0.0, 1000.0)}
     # scores: the mean of the last 5 evaluations, final - 1, + 1, 0, - 2, + 2, i.e. the final one
     np.testing.assert_allclose(matrices["A-v0"]["td3_fqf", 7], [[6.0], [8.0]])
@@ -529,10 +549,10 @@ def test_scores_across_environments_are_min_max_normalised(plot_module):
     np.testing.assert_allclose(matrices["all_envs"]["td3_qr", 7], [[0.2, 0.2], [0.4, 0.4]])
 
 
-def test_seed_counts_read_as_english(plot_module):
+def test_seed_counts_read_as_english(plot_figures):
     """Figures say '1 seed', not '1 seeds'."""
-    assert plot_module.seeds_label(1) == "1 seed"
-    assert plot_module.seeds_label(3) == "3 seeds"
+    assert plot_figures.seeds_label(1) == "1 seed"
+    assert plot_figures.seeds_label(3) == "3 seeds"
 
 
 def write_fake_run(folder: Path, config: dict, returns):
@@ -544,31 +564,35 @@ def write_fake_run(folder: Path, config: dict, returns):
     (folder / "summary.json").write_text(json.dumps({"wall_time": 10.0, "steps": 100 * len(returns)}))
 
 
-def test_plot_keeps_risk_and_noise_settings_apart(plot_module, tmp_path):
+def test_plot_keeps_risk_and_noise_settings_apart(plot_module, plot_runs, tmp_path):
     # the same env, algorithm, N and seed, neutral and CVaR: two groups, never one
     base = {"env": "tasks.risky:RiskyChoice-v0", "algo": "sac_qr", "n_quantiles": 7, "seed": 1}
     write_fake_run(tmp_path / "a", {**base, "risk": "neutral", "risk_param": None}, [1.0, 1.5])
     write_fake_run(tmp_path / "b", {**base, "risk": "cvar", "risk_param": 0.25}, [1.0, 1.0])
     write_fake_run(tmp_path / "c", {**base, "seed": 2}, [1.0, 1.4])  # a config from before --risk: neutral
     write_fake_run(tmp_path / "d", {**base, "reward_noise": 1.0, "sticky_actions": 0.25, "obs_noise": 0.0}, [1.0, 1.2])
-    runs = plot_module.load_runs(tmp_path)
+    runs = plot_runs.load_runs(tmp_path)
     assert sorted(run.task for run in runs) == ["tasks.risky:RiskyChoice-v0"] * 2 + [
-        "tasks.risky:RiskyChoice-v0__risk-cvar0.25", "tasks.risky:RiskyChoice-v0__rnoise1__sticky0.25"]
+        "tasks.risky:RiskyChoice-v0__cvar0.25", "tasks.risky:RiskyChoice-v0__rnoise1__sticky0.25"]
+    # the setting is spelled as in the run folder's name (utils.naming: one spelling)
+    from utils.naming import run_name
+
+    assert run_name({**base, "risk": "cvar", "risk_param": 0.25}, "sac_qr", 0).endswith("__cvar0.25__0")
     assert plot_module.main([str(tmp_path), "--bootstrap-reps", "50"]) == 0
     summary = (tmp_path / "plots" / "summary.md").read_text()
-    assert "## tasks.risky:RiskyChoice-v0__risk-cvar0.25" in summary and "## tasks.risky:RiskyChoice-v0\n" in summary
+    assert "## tasks.risky:RiskyChoice-v0__cvar0.25" in summary and "## tasks.risky:RiskyChoice-v0\n" in summary
     rows = list(csv.DictReader(open(tmp_path / "plots" / "summary.csv")))
     assert len(rows) == 3, rows
 
 
-def test_plot_draws_calibration_when_the_runs_have_it(plot_module, tmp_path):
+def test_plot_draws_calibration_when_the_runs_have_it(plot_module, plot_runs, tmp_path):
     base = {"env": "Pendulum-v1", "algo": "sac_qr", "n_quantiles": 7}
     for seed in (1, 2):
         write_fake_run(tmp_path / f"s{seed}", {**base, "seed": seed}, [-1000.0, -500.0, -200.0])
         rows = ["step,w1,mean_error,predicted_q,return_mean,return_std,episodes"]
         rows += [f"{(i + 1) * 100},{w1},{-w1 / 2},0,0,0,10" for i, w1 in enumerate([300.0, 100.0 * seed, 20.0 * seed])]
         (tmp_path / f"s{seed}" / "calibration.csv").write_text("\n".join(rows) + "\n")
-    runs = plot_module.load_runs(tmp_path)
+    runs = plot_runs.load_runs(tmp_path)
     assert [run.calibration_w1.tolist() for run in runs] == [[300.0, 100.0, 20.0], [300.0, 200.0, 40.0]]
     assert plot_module.main([str(tmp_path), "--bootstrap-reps", "50"]) == 0
     assert (tmp_path / "plots" / "Pendulum-v1__calibration_w1.png").stat().st_size > 1000
@@ -624,11 +648,11 @@ def test_plot_of_one_run_in_two_folders_is_an_error(plot_module, tmp_path):
         plot_module.main([str(tmp_path / "a"), str(tmp_path / "b")])
 
 
-def test_spearman_rank_correlation(plot_module):
-    assert plot_module.spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
-    assert plot_module.spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
+def test_spearman_rank_correlation(plot_stats):
+    assert plot_stats.spearman([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
+    assert plot_stats.spearman([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
     # ranks (0 1 2 3) against (0 2 1 3): 1 - 6 * 2 / (4 * 15) = 0.8
-    assert plot_module.spearman([0.1, 0.2, 0.3, 0.4], [5, 7, 6, 100]) == pytest.approx(0.8)
+    assert plot_stats.spearman([0.1, 0.2, 0.3, 0.4], [5, 7, 6, 100]) == pytest.approx(0.8)
 
 
 def test_probability_of_improvement_is_computed_per_n(plot_module, tmp_path):
@@ -645,18 +669,18 @@ def test_probability_of_improvement_is_computed_per_n(plot_module, tmp_path):
     assert rows == {7: 0.0, 51: 1.0}
 
 
-def test_settings_of_one_environment_share_its_normaliser(plot_module, tmp_path):
+def test_settings_of_one_environment_share_its_normaliser(plot_runs, plot_stats, tmp_path):
     # a forced-fraction setting where nothing learns must not score 1 on its own scale
     base = {"env": "Pendulum-v1", "algo": "sac_iqn", "n_quantiles": 7, "seed": 1}
     write_fake_run(tmp_path / "uniform", base, [-1000.0, -100.0])
     write_fake_run(tmp_path / "clustered", {**base, "tau_sampling": "clustered:3"}, [-1000.0, -900.0])
-    groups = {(run.task, run.algo, run.n_quantiles): [run] for run in plot_module.load_runs(tmp_path)}
-    scores, normalisers = plot_module.score_matrices(groups, last_evals=1)
+    groups = {(run.task, run.algo, run.n_quantiles): [run] for run in plot_runs.load_runs(tmp_path)}
+    scores, normalisers = plot_stats.score_matrices(groups, last_evals=1)
     assert normalisers == {"Pendulum-v1": (-1000.0, -100.0), "Pendulum-v1__tau-clustered3": (-1000.0, -100.0)}
-    assert plot_module.ALL_ENVS not in scores  # one environment: its settings are not tasks to average over
+    assert plot_stats.ALL_ENVS not in scores  # one environment: its settings are not tasks to average over
     # with a second environment, one column each (in name order): (-50 + 100) / 100 for the other
     # environment, 1 for the default setting, (-900 + 1000) / 900 for the clustered one
     write_fake_run(tmp_path / "other", {**base, "env": "Other-v0"}, [-100.0, 0.0, -50.0])
-    groups = {(run.task, run.algo, run.n_quantiles): [run] for run in plot_module.load_runs(tmp_path)}
-    scores, _ = plot_module.score_matrices(groups, last_evals=1)
-    assert scores[plot_module.ALL_ENVS]["sac_iqn", 7] == pytest.approx(np.array([[0.5, 1.0, 100 / 900]]))
+    groups = {(run.task, run.algo, run.n_quantiles): [run] for run in plot_runs.load_runs(tmp_path)}
+    scores, _ = plot_stats.score_matrices(groups, last_evals=1)
+    assert scores[plot_stats.ALL_ENVS]["sac_iqn", 7] == pytest.approx(np.array([[0.5, 1.0, 100 / 900]]))

@@ -1,14 +1,18 @@
 """algos/evaluate.py: a trained model evaluates to what its run wrote, records MP4, rejects bad input."""
 
 import json
+import os
 import re
+import subprocess
+import sys
+from pathlib import Path
 
 import imageio.v3 as iio
 import imageio_ffmpeg
 import pytest
 import torch
 
-from tests.conftest import ALGOS, tiny_for
+from tests.conftest import ALGOS, REPO_ROOT, tiny_for
 
 # One evaluation, at the last step: evaluate.py's default seed then replays exactly those episodes.
 ONE_EVAL = dict(total_timesteps=300, learning_starts=100, eval_freq=300, eval_episodes=2)
@@ -109,3 +113,17 @@ def test_unknown_algorithm_and_foreign_file(run_evaluate, assert_error_exit, tin
 @pytest.mark.parametrize("episodes", ["0", "-1", "two"])
 def test_bad_episodes(episodes, run_evaluate, assert_error_exit, tiny_runs):
     assert "--episodes" in assert_error_exit(run_evaluate(tiny_runs("sac_qr"), "--episodes", episodes), 2)
+
+
+def test_loaded_by_path_it_finds_what_the_scripts_import(tmp_path):
+    """bench/risk_choice.py loads algos/evaluate.py by its path, in a process whose sys.path lacks algos/:
+    evaluate.py's own imports (tasks.stochastic) and the scripts' (utils.run, ...) must still resolve."""
+    code = ("import importlib.util, sys; spec = importlib.util.spec_from_file_location('evaluate', sys.argv[1]); "
+            "m = importlib.util.module_from_spec(spec); spec.loader.exec_module(m); "
+            "print(m.load_script('sac_qr').Actor.__name__, list(m.NOISE_FLAGS))")
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    proc = subprocess.run([sys.executable, "-c", code, str(Path(REPO_ROOT) / "algos" / "evaluate.py")], cwd=tmp_path,
+                          env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split()[0] == "Actor"
+    assert "reward_noise" in proc.stdout and "obs_noise" in proc.stdout
