@@ -4,6 +4,7 @@ The W&B run's id is kept in the run folder (wandb_id), so a --resume continues t
 """
 
 import os
+import secrets
 from dataclasses import asdict
 
 
@@ -17,7 +18,7 @@ def start_tracking(args, algo: str, run_dir: str):
         with open(id_path) as f:
             run_id = f.read().strip()
     else:
-        run_id = wandb.util.generate_id()
+        run_id = secrets.token_hex(4)  # not the seeded generators (wandb 0.31 has no wandb.util.generate_id)
         with open(id_path, "w") as f:
             f.write(run_id)
     return wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
