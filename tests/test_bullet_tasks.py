@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from tests.conftest import tiny_for
+from tests.conftest import tiny_for, train_in_process
+from utils.envs import to_env_action
 
 # (observation size, action size) of the pybullet_envs_gymnasium tasks, both with actions in [-1, 1]
 TASKS = {"AntBulletEnv-v0": (28, 8), "HumanoidBulletEnv-v0": (44, 17)}
@@ -27,13 +28,9 @@ def bullet_runs(tmp_path_factory):
         key = (module.__name__, env_id)
         if key not in cache:
             out = tmp_path_factory.mktemp(f"{module.__name__}_{env_id}")
-            threads = torch.get_num_threads()
-            try:
-                module.train(module.Args(**dict(tiny_for(module.__name__.removeprefix("algos_")), env=env_id,
-                                                total_timesteps=300, learning_starts=100, eval_freq=300,
-                                                output_dir=str(out), run_name="run")))
-            finally:
-                torch.set_num_threads(threads)  # train() set 1 thread for the whole test process
+            train_in_process(module, dict(tiny_for(module.__name__.removeprefix("algos_")), env=env_id,
+                                          total_timesteps=300, learning_starts=100, eval_freq=300,
+                                          output_dir=str(out), run_name="run"))
             cache[key] = out / "run"
         return cache[key]
 
@@ -65,15 +62,15 @@ def test_task_runs_with_its_shapes(algo, env_id, bullet_runs, read_scalars):
 
 @pytest.mark.parametrize("env_id", list(TASKS))
 def test_actions_reach_the_bounds(algo, env_id):
-    """The normalised actions -1 and 1 are the task's bounds; the actor's tanh keeps inside them."""
+    """The normalised actions -1 and 1 are the task's bounds (utils.envs); the script's actor keeps inside them."""
     import pybullet_envs_gymnasium  # noqa: F401
 
     env = gym.make(env_id)
     space = env.action_space
     env.close()
     act_dim = TASKS[env_id][1]
-    np.testing.assert_array_equal(algo.to_env_action(-np.ones(act_dim, np.float32), space), space.low)
-    np.testing.assert_array_equal(algo.to_env_action(np.ones(act_dim, np.float32), space), space.high)
+    np.testing.assert_array_equal(to_env_action(-np.ones(act_dim, np.float32), space), space.low)
+    np.testing.assert_array_equal(to_env_action(np.ones(act_dim, np.float32), space), space.high)
     actor = algo.Actor(TASKS[env_id][0], act_dim, 16)
     with torch.no_grad():
         action = actor.act(100 * torch.randn(64, TASKS[env_id][0]))

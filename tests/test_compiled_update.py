@@ -1,8 +1,8 @@
-"""The update as three compiled functions (issue 12): --compile computes what eager computes; the
-pieces that make it sync-free (a device-side non-finite flag, a packed replay buffer, the critic
-as a constant of the actor's loss through a frozen view) do what they say."""
-
-import io
+"""The update as three compiled functions (issue 12), per script: --compile computes what eager
+computes, falls back to eager where compiling fails, and each script's critic works as a constant of
+the actor's loss through a frozen view. The other pieces that make the update sync-free (the
+device-side non-finite flag, the packed replay buffer) are tested once: tests/test_run.py,
+tests/test_checkpoint.py."""
 
 import numpy as np
 import pytest
@@ -59,58 +59,33 @@ def test_compile_failure_falls_back_to_eager_for_the_whole_update(monkeypatch, t
     assert err.count("warning: --compile failed (RuntimeError: no C++ compiler found)") == 4, err  # the three update functions and the loss terms
 
 
+def test_maybe_compile_falls_back_to_eager_once(monkeypatch, capsys):
+    """utils.compile: off, the function itself; where compiling fails, a warning (its first line) and
+    the eager function from then on; a failure of the function itself is raised, not swallowed."""
+    from utils.compile import compiled_kernel, maybe_compile
+
+    def double(x):
+        return 2 * x
+
+    assert maybe_compile(double, False) is double and compiled_kernel(double, False) is double
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    fn = maybe_compile(double, True)
+    assert [fn(torch.tensor(k)).item() for k in range(3)] == [0, 2, 4]
+    err = capsys.readouterr().err
+    assert err == "warning: --compile failed (RuntimeError: no C++ compiler found); running without it\n", err
+
+    def broken(x):
+        raise ValueError("the function's own bug")
+
+    fn = maybe_compile(broken, True)
+    for _ in range(2):
+        with pytest.raises(ValueError, match="own bug"):
+            fn(torch.tensor(1))
+
+
 @pytest.fixture(params=ALGOS, ids=ALGOS)
 def m(request):
     return load_algo(request.param)
-
-
-def test_non_finite_flag_names_the_first_bad_step_and_only_when_checked(m):
-    flag = m.NonFiniteFlag(torch.device("cpu"))
-    flag.record(5, torch.tensor(1.0), torch.tensor(-2.0))
-    flag.check()  # all finite: nothing
-    flag.record(6, torch.tensor(1.0), torch.tensor(float("nan")))  # recorded, not raised: no sync here
-    flag.record(7, torch.tensor(float("inf")))
-    flag.record(8, torch.tensor(0.0))
-    with pytest.raises(FloatingPointError, match=r"non-finite loss at step 6$"):
-        flag.check()
-
-
-def test_replay_buffer_packs_rows_and_round_trips(m):
-    rb = m.ReplayBuffer(4, obs_dim=3, act_dim=2, device=torch.device("cpu"))
-    rows = []
-    for k in range(6):  # wraps around: the last 4 stay
-        obs, act = np.full(3, k, np.float32), np.array([k, -k], np.float32)
-        rows.append((obs, act, 0.5 * k, obs + 100, k % 2 == 1))
-        rb.add(*rows[-1])
-    assert (rb.size, rb.ptr) == (4, 2)
-    obs, actions, rewards, next_obs, terminated = rb.fields(rb.data)
-    assert [obs.shape, actions.shape, rewards.shape, next_obs.shape, terminated.shape] == [
-        (4, 3), (4, 2), (4,), (4, 3), (4,)]
-    for slot, k in zip(range(4), [4, 5, 2, 3]):  # slot i holds the latest row written there
-        assert obs[slot].tolist() == [k] * 3 and actions[slot].tolist() == [k, -k]
-        assert rewards[slot].item() == 0.5 * k and next_obs[slot].tolist() == [k + 100] * 3
-        assert terminated[slot].item() == float(k % 2 == 1)
-    batch = rb.sample(64)
-    assert set(batch[2].tolist()) <= {2.0, 2.5, 1.0, 1.5}  # only stored rows, their fields together
-    assert torch.equal(batch[3], batch[0] + 100)
-
-    state = rb.state_dict()
-    assert {key: state[key].shape for key in rb.FIELDS} == {
-        "obs": (4, 3), "actions": (4, 2), "rewards": (4,), "next_obs": (4, 3), "terminated": (4,)}
-    other = m.ReplayBuffer(8, obs_dim=3, act_dim=2, device=torch.device("cpu"))
-    other.load_state_dict(state)
-    assert (other.size, other.ptr) == (4, 2)
-    assert torch.equal(other.data[:4], rb.data)
-    # a copy: later adds leave it as it was; saved, it holds the filled rows, not the capacity
-    saved = [x.clone() for x in (state[key] for key in rb.FIELDS)]
-    rb.add(np.zeros(3, np.float32), np.zeros(2, np.float32), 9.0, np.zeros(3, np.float32), False)
-    assert all(torch.equal(state[key], x) for key, x in zip(rb.FIELDS, saved))
-    big = m.ReplayBuffer(100_000, obs_dim=3, act_dim=2, device=torch.device("cpu"))
-    for row in rows:
-        big.add(*row)
-    file = io.BytesIO()
-    torch.save(big.state_dict(), file)
-    assert file.tell() < 10_000  # 6 rows of 10 floats and the file's overhead; the capacity is 4 MB
 
 
 def _critic_and_inputs(m):
@@ -129,8 +104,10 @@ def _critic_and_inputs(m):
 
 
 def test_frozen_view_is_the_critic_as_a_constant(m):
+    from utils.ensemble import frozen_view
+
     critic, q, act = _critic_and_inputs(m)
-    frozen = m.frozen_view(critic)
+    frozen = frozen_view(critic)
     act = act.requires_grad_(True)
     torch.testing.assert_close(q(frozen, act), q(critic, act))
     q(frozen, act).sum().backward()
@@ -142,5 +119,5 @@ def test_frozen_view_is_the_critic_as_a_constant(m):
     torch.testing.assert_close(q(frozen, act), q(critic, act))
     assert not list(frozen.parameters())  # nothing for an optimiser or a checkpoint to pick up
     if "td3_" in m.__name__:
-        first = m.frozen_view(critic, members=1)
+        first = frozen_view(critic, members=1)
         torch.testing.assert_close(q(first, act), q(critic, act)[:1])  # TD3's actor: critic 1 alone

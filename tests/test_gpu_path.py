@@ -1,25 +1,24 @@
 """The GPU path: checkpoints that resume whichever device wrote them, sweeps spread over the GPUs,
 peers timed on the scripts' device.
 
-Most of it is testable without a GPU: what a checkpoint holds (CPU tensors, no CUDA random state,
-the replay buffer's filled rows only), and the loading of one written on a GPU (its tensors tagged
-with a CUDA device, as torch.save tags a GPU run's). The tests marked `needs_cuda` run the scripts
-on CUDA and skip, saying why, where torch sees no GPU.
+Most of it is testable without a GPU: a checkpoint written on a GPU (its tensors tagged with a CUDA
+device, as torch.save tags a GPU run's) resumes on the CPU from the command line here; every script
+resumes from one, bit for bit, in tests/test_resume.py, and load_checkpoint and the random states are
+tested in tests/test_checkpoint.py. The tests marked `needs_cuda` run the scripts on CUDA and skip,
+saying why, where torch sees no GPU.
 """
 
 import csv
 import os
-import random
 import shutil
 import subprocess
 import sys
 import types
 
-import numpy as np
 import pytest
 import torch
 
-from tests.conftest import REPO_ROOT, load_bench, tiny_for
+from tests.conftest import REPO_ROOT, interrupted_run, load_algo, load_bench, save_as_from_cuda, tensors, tiny_for
 
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(),
                                 reason="needs a CUDA GPU: torch.cuda.is_available() is False here")
@@ -31,10 +30,6 @@ STEPS, CHECKPOINT_AT, EVAL_FREQ = 200, 100, 50
 CUDA_STEPS, CUDA_CHECKPOINT_AT = 500, 250
 
 
-class StopAfterCheckpoint(Exception):
-    """Raised just after checkpoint.pt is written: the run dies there, as a preempted one does."""
-
-
 def run_args(algo, output_dir, **overrides) -> dict:
     """Args of a tiny CPU run of `algo` (a module) that stops for good at STEPS; overrides win."""
     args = dict(tiny_for(algo), env="Pendulum-v1", total_timesteps=STEPS, eval_freq=EVAL_FREQ,
@@ -42,102 +37,16 @@ def run_args(algo, output_dir, **overrides) -> dict:
     return {**args, **overrides}
 
 
-def interrupted_run(module, args: dict):
-    """train(args) in this process, stopped right after its first checkpoint; returns the run folder."""
-    save_atomic = module.save_atomic
-
-    def save_then_stop(obj, path):
-        save_atomic(obj, path)
-        if os.path.basename(path) == "checkpoint.pt":
-            raise StopAfterCheckpoint
-
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(module, "save_atomic", save_then_stop)
-        with pytest.raises(StopAfterCheckpoint):
-            module.train(module.Args(**args))
-    return os.path.join(args["output_dir"], args["run_name"])
-
-
-def tensors(obj, where="checkpoint"):
-    """(path, tensor) for every tensor in a nest of dicts, lists and tuples."""
-    if isinstance(obj, torch.Tensor):
-        yield where, obj
-    elif isinstance(obj, dict):
-        for key, value in obj.items():
-            yield from tensors(value, f"{where}[{key!r}]")
-    elif isinstance(obj, (list, tuple)):
-        for i, value in enumerate(obj):
-            yield from tensors(value, f"{where}[{i}]")
-
-
-def save_as_from_cuda(obj, path):
-    """torch.save with every storage tagged "cuda:0", as a GPU run's checkpoint is: loading it
-    without a map_location needs that GPU."""
-    registry = torch.serialization._package_registry
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(torch.serialization, "_package_registry",
-                   [(-1, lambda storage: "cuda:0", lambda storage, location: None), *registry])
-        torch.save(obj, path)
-
-
 def read_rows(path):
     with open(path, newline="") as f:
         return [row for row in csv.reader(f)][1:]
 
 
-@pytest.fixture(scope="module")
-def cpu_checkpoint(algo, tmp_path_factory):
-    """A CPU run of `algo` stopped just after its checkpoint at CHECKPOINT_AT: (args, run folder)."""
-    args = run_args(algo, tmp_path_factory.mktemp("stopped"))
-    return args, interrupted_run(algo, args)
-
-
-# ---------------------------------------------------------------------------------------------
-# On the CPU: what a checkpoint holds, and how it loads
-# ---------------------------------------------------------------------------------------------
-
-
-def test_cpu_checkpoint_holds_cpu_tensors_and_no_cuda_state(cpu_checkpoint):
-    _, run_dir = cpu_checkpoint
-    ckpt = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)  # each tensor where it was saved
-    assert ckpt["step"] == CHECKPOINT_AT
-    found = list(tensors(ckpt))
-    assert len(found) > 10
-    assert [where for where, t in found if t.device.type != "cpu"] == []
-    assert "cuda" not in ckpt["rng"]  # a CPU run draws nothing from a CUDA generator
-
-
-def test_checkpoint_holds_only_the_filled_rows_of_the_buffer(cpu_checkpoint):
-    _, run_dir = cpu_checkpoint
-    rb = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)["rb"]
-    assert rb["size"] == CHECKPOINT_AT < STEPS  # the capacity is STEPS: half of it is empty
-    row_width = sum(rb[key].numel() // rb["size"] for key in BUFFER_KEYS)  # 2 S + A + 2 floats
-    for key in BUFFER_KEYS:
-        t = rb[key]
-        assert t.shape[0] == rb["size"], key
-        # a slice saved as such brings its whole storage, the empty rows too: the fields are views of
-        # one storage that holds the filled rows and nothing else
-        assert t.untyped_storage().nbytes() == rb["size"] * row_width * t.element_size(), key
-
-
-def test_load_checkpoint_maps_a_gpu_checkpoint_to_the_cpu(algo, cpu_checkpoint, tmp_path):
-    _, run_dir = cpu_checkpoint
-    saved = torch.load(os.path.join(run_dir, "checkpoint.pt"), weights_only=True)
-    path = tmp_path / "checkpoint.pt"
-    save_as_from_cuda(saved, path)
-    if not torch.cuda.is_available():  # the file does name a CUDA device
-        with pytest.raises(RuntimeError, match="CUDA"):
-            torch.load(path, weights_only=True)
-    loaded = algo.load_checkpoint(path)
-    assert [where for where, t in tensors(loaded) if t.device.type != "cpu"] == []
-    for (where, a), (_, b) in zip(tensors(saved), tensors(loaded), strict=True):
-        assert torch.equal(a, b), where
-    algo.set_rng_state(loaded["rng"], torch.device("cpu"))  # CPU tensors: accepted as they are
-
-
-def test_a_gpu_checkpoint_resumes_on_the_cpu(algo, cpu_checkpoint, tmp_path, run_script):
-    # as a requeued SLURM task on a node without the GPU that wrote the checkpoint
-    args, run_dir = cpu_checkpoint
+def test_a_gpu_checkpoint_resumes_on_the_cpu_from_the_command_line(tmp_path, run_script):
+    # as a requeued SLURM task on a node without the GPU that wrote the checkpoint: `--resume`
+    algo = load_algo("sac_qr")
+    args = run_args(algo, tmp_path / "stopped")
+    run_dir = interrupted_run(algo, args)
     shutil.copytree(run_dir, tmp_path / "run")
     ckpt_path = tmp_path / "run" / "checkpoint.pt"
     save_as_from_cuda(torch.load(ckpt_path, weights_only=True), ckpt_path)
@@ -150,20 +59,6 @@ def test_a_gpu_checkpoint_resumes_on_the_cpu(algo, cpu_checkpoint, tmp_path, run
     assert [int(row[0]) for row in rows] == [50, 100, 150, 200]
     assert rows[:2] == before  # wall times included: kept from before the stop, not run again
     assert not ckpt_path.exists() and (tmp_path / "run" / "summary.json").exists()
-
-
-def test_rng_state_round_trip_and_old_checkpoints(algo, tmp_path):
-    cpu = torch.device("cpu")
-    state = algo.rng_state(cpu)
-    assert "cuda" not in state
-    draws = (random.random(), np.random.rand(), torch.rand(3))
-    torch.save(state, tmp_path / "rng.pt")
-    # the saved state, and the form of checkpoints before it: a list of the GPUs' states, [] without CUDA
-    for restored in [algo.load_checkpoint(tmp_path / "rng.pt"), dict(state, cuda=[])]:
-        algo.set_rng_state(restored, cpu)
-        again = (random.random(), np.random.rand(), torch.rand(3))
-        assert again[:2] == draws[:2]
-        assert torch.equal(again[2], draws[2])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -279,7 +174,9 @@ def test_cuda_run_resumes_and_its_model_loads_on_the_cpu(algo, tmp_path, run_scr
         t = rb[key]
         assert t.device.type == "cpu" and t.shape[0] == CUDA_CHECKPOINT_AT, key
         assert t.untyped_storage().nbytes() == t.numel() * t.element_size(), key
-    assert [where for where, t in tensors(algo.load_checkpoint(ckpt_path)) if t.device.type != "cpu"] == []
+    from utils.checkpoint import load_checkpoint
+
+    assert [where for where, t in tensors(load_checkpoint(ckpt_path)) if t.device.type != "cpu"] == []
 
     proc = run_script(algo, **dict(args, resume=True))
     assert proc.returncode == 0, proc.stderr
@@ -300,15 +197,17 @@ def test_cuda_run_resumes_and_its_model_loads_on_the_cpu(algo, tmp_path, run_scr
 
 
 @needs_cuda
-def test_cuda_rng_state_is_that_of_the_device_in_use(algo):
+def test_cuda_rng_state_is_that_of_the_device_in_use():
+    from utils.checkpoint import rng_state, set_rng_state
+
     device = torch.device("cuda")
-    state = algo.rng_state(device)
+    state = rng_state(device)
     assert state["cuda"].device.type == "cpu"
     draws = torch.rand(3, device=device)
-    algo.set_rng_state(state, device)
+    set_rng_state(state, device)
     assert torch.equal(torch.rand(3, device=device), draws)
     # the old form, a list of every GPU's state, restores device 0's
-    algo.set_rng_state(dict(state, cuda=[state["cuda"]]), device)
+    set_rng_state(dict(state, cuda=[state["cuda"]]), device)
     assert torch.equal(torch.rand(3, device=device), draws)
 
 

@@ -1,4 +1,5 @@
-"""The quantile Huber loss and the fixed fractions, against hand computations and a naive reference.
+"""The quantile Huber loss of every script (each has its own) and QR's fixed fractions, against hand
+computations and a naive reference. (maybe_compile's fallback: tests/test_compiled_update.py.)
 
     rho^kappa_tau(u) = |tau - 1{u < 0}| * L_kappa(u) / kappa,   u = T_j - theta_i
     L_kappa(u) = u^2 / 2 if |u| <= kappa else kappa (|u| - kappa / 2)
@@ -9,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.conftest import broken_compile
+from utils.compile import maybe_compile
 
 
 def naive_quantile_huber_loss(quantiles, target, taus, kappa):
@@ -183,7 +184,7 @@ def test_compiled_loss_matches_eager(algo):
     # --compile must not change what is computed: the compiled value and gradient equal the eager
     # ones to float32 rounding (the sums may run in another order)
     quantiles, target, taus = (x.float() for x in random_case(batch=16, n=9, m=9, leading=(2,), seed=4))
-    compiled = algo.maybe_compile(algo.quantile_huber_terms, True)
+    compiled = maybe_compile(algo.quantile_huber_terms, True)
     for kappa in [0.5, 1.0]:
         values = []
         for terms in [algo.quantile_huber_terms, compiled]:
@@ -193,16 +194,3 @@ def test_compiled_loss_matches_eager(algo):
             values.append((loss.detach(), q.grad))
         torch.testing.assert_close(values[1][0], values[0][0], rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(values[1][1], values[0][1], rtol=1e-5, atol=1e-7)
-
-
-def test_compile_failure_falls_back_to_eager(algo, monkeypatch, capsys):
-    monkeypatch.setattr(algo.torch, "compile", broken_compile)
-    terms = algo.maybe_compile(algo.quantile_huber_terms, True)
-    quantiles, target, taus = random_case()
-    for _ in range(2):  # warns once, then stays eager
-        loss, grad = terms(quantiles, target, taus, 1.0)
-    expected = algo.quantile_huber_terms(quantiles, target, taus, 1.0)
-    assert loss.item() == expected[0].item()
-    torch.testing.assert_close(grad, expected[1])
-    err = capsys.readouterr().err
-    assert err.count("warning: --compile failed (RuntimeError: no C++ compiler found)") == 1, err

@@ -1,26 +1,26 @@
-"""--risk: the distortions against hand values and closed forms, the staircase weights, IQN's
-distorted estimate, the flags' errors and outputs, and a task where the choice must differ."""
+"""--risk: the distortions against hand values and closed forms and the staircase weights, once
+(algos/utils/risk.py); per script, its Q_beta (QR's and FQF's risk_q_value against the closed form,
+IQN's distorted estimate) and that --risk reaches its actor; the flags' errors, and a task where the
+choice must differ."""
 
 import csv
-import json
 import math
 
 import pytest
 import torch
 
-from tests.conftest import ALGOS, load_algo
+from tests.conftest import ALGOS, load_algo, tiny_for, train_in_process
+from utils.checks import UserError
+from utils.risk import distortion, distortion_inverse, staircase_weights
+from utils.run import RunArgs, check_run_args
 
-STAIRCASE_ALGOS = [name for name in ALGOS if not name.endswith("_iqn")]  # they have G = beta^-1
 IQN_ALGOS = [name for name in ALGOS if name.endswith("_iqn")]
+QR_ALGOS = [name for name in ALGOS if name.endswith("_qr")]
+FQF_ALGOS = [name for name in ALGOS if name.endswith("_fqf")]
 SETTINGS = [("cvar", 0.25), ("cvar", 1.0), ("wang", -0.75), ("wang", 0.75), ("cpw", 0.71), ("cpw", 0.3),
             ("power", -2.0), ("power", 2.0), ("power", 0.0)]
 
 PHI = torch.distributions.Normal(0.0, 1.0)
-
-
-@pytest.fixture(params=STAIRCASE_ALGOS, ids=STAIRCASE_ALGOS, scope="module")
-def staircase_algo(request):
-    return load_algo(request.param)
 
 
 @pytest.fixture(params=IQN_ALGOS, ids=IQN_ALGOS, scope="module")
@@ -46,64 +46,63 @@ HAND = [("cvar", 0.25, 0.5, 0.125), ("wang", 0.75, 0.5, 0.773373), ("wang", -0.7
 
 
 @pytest.mark.parametrize("risk,eta,tau,expected", HAND, ids=[f"{r}{e}@{t}" for r, e, t, _ in HAND])
-def test_distortion_hand_values(algo, risk, eta, tau, expected):
-    value = algo.distortion(torch.tensor([tau], dtype=torch.float64), risk, eta)
+def test_distortion_hand_values(risk, eta, tau, expected):
+    value = distortion(torch.tensor([tau], dtype=torch.float64), risk, eta)
     assert value.item() == pytest.approx(expected, abs=2e-6)
 
 
 @pytest.mark.parametrize("risk,eta", [("cvar", 1.0), ("wang", 0.0), ("power", 0.0), ("cpw", 1.0)])
-def test_neutral_cases_are_the_identity(algo, risk, eta):
+def test_neutral_cases_are_the_identity(risk, eta):
     taus = grid()
-    torch.testing.assert_close(algo.distortion(taus, risk, eta), taus, rtol=0, atol=1e-12)
+    torch.testing.assert_close(distortion(taus, risk, eta), taus, rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("risk,eta", SETTINGS)
-def test_distortion_is_increasing_from_0_to_1(algo, risk, eta):
+def test_distortion_is_increasing_from_0_to_1(risk, eta):
     taus = torch.cat([torch.zeros(1, dtype=torch.float64), grid(), torch.ones(1, dtype=torch.float64)])
-    beta = algo.distortion(taus, risk, eta)
+    beta = distortion(taus, risk, eta)
     assert beta[0].item() == pytest.approx(0.0, abs=1e-12)
     assert beta[-1].item() == pytest.approx(eta if risk == "cvar" else 1.0, abs=1e-12)
     assert (beta.diff() > 0).all()
 
 
 @pytest.mark.parametrize("risk,eta", [s for s in SETTINGS if s[0] != "cvar"])
-def test_inverse_inverts_the_distortion(staircase_algo, risk, eta):
+def test_inverse_inverts_the_distortion(risk, eta):
     taus = grid()
-    torch.testing.assert_close(staircase_algo.distortion_inverse(staircase_algo.distortion(taus, risk, eta), risk, eta),
+    torch.testing.assert_close(distortion_inverse(distortion(taus, risk, eta), risk, eta),
                                taus, rtol=0, atol=1e-9)
     # beta(G(u)) = u, less tightly: where beta is steep (cpw near 1), a bisection step of t moves beta far more
-    torch.testing.assert_close(staircase_algo.distortion(staircase_algo.distortion_inverse(taus, risk, eta), risk, eta),
+    torch.testing.assert_close(distortion(distortion_inverse(taus, risk, eta), risk, eta),
                                taus, rtol=0, atol=1e-6)
 
 
-def test_cvar_inverse(staircase_algo):
+def test_cvar_inverse():
     # beta maps (0, 1) onto (0, eta): every u >= eta has G(u) = 1
     u = torch.tensor([0.0, 0.05, 0.125, 0.25, 0.5, 1.0], dtype=torch.float64)
-    torch.testing.assert_close(staircase_algo.distortion_inverse(u, "cvar", 0.25),
+    torch.testing.assert_close(distortion_inverse(u, "cvar", 0.25),
                                torch.tensor([0.0, 0.2, 0.5, 1.0, 1.0, 1.0], dtype=torch.float64))
 
 
 @pytest.mark.parametrize("risk,eta", SETTINGS + [("neutral", None)])
-def test_staircase_weights_are_probabilities(staircase_algo, risk, eta):
+def test_staircase_weights_are_probabilities(risk, eta):
     torch.manual_seed(0)
     inner = torch.rand(64, 9).sort(-1).values  # random staircases, 10 steps each, in float32
     taus = torch.cat([torch.zeros(64, 1), inner, torch.ones(64, 1)], dim=-1)
-    weights = staircase_algo.staircase_weights(taus, risk, eta)
+    weights = staircase_weights(taus, risk, eta)
     assert weights.shape == (64, 10)
     assert (weights >= 0).all()
     torch.testing.assert_close(weights.sum(-1), torch.ones(64), rtol=0, atol=1e-6)
 
 
-def test_staircase_weights_by_hand(staircase_algo):
+def test_staircase_weights_by_hand():
     # CVaR_0.25 over the 4 steps of [0, 1/4, 1/2, 3/4, 1]: all weight on the first step; over 8 steps, 1/2 each
     # on the first two; Wang -0.75 over 2 steps: G(1/2) = Phi(0.75) = 0.773373 on the lower one
-    algo = staircase_algo
     quarter = torch.tensor([0.0, 0.25, 0.5, 0.75, 1.0])
-    torch.testing.assert_close(algo.staircase_weights(quarter, "cvar", 0.25), torch.tensor([1.0, 0.0, 0.0, 0.0]))
+    torch.testing.assert_close(staircase_weights(quarter, "cvar", 0.25), torch.tensor([1.0, 0.0, 0.0, 0.0]))
     eighth = torch.arange(9) / 8
-    torch.testing.assert_close(algo.staircase_weights(eighth, "cvar", 0.25), torch.tensor([0.5, 0.5, 0, 0, 0, 0, 0, 0.0]))
+    torch.testing.assert_close(staircase_weights(eighth, "cvar", 0.25), torch.tensor([0.5, 0.5, 0, 0, 0, 0, 0, 0.0]))
     half = torch.tensor([0.0, 0.5, 1.0])
-    torch.testing.assert_close(algo.staircase_weights(half, "wang", -0.75), torch.tensor([0.773373, 0.226627]), atol=1e-6, rtol=0)
+    torch.testing.assert_close(staircase_weights(half, "wang", -0.75), torch.tensor([0.773373, 0.226627]), atol=1e-6, rtol=0)
 
 
 def normal_cvar(alpha):
@@ -112,16 +111,17 @@ def normal_cvar(alpha):
     return -(torch.exp(-z ** 2 / 2) / math.sqrt(2 * math.pi)).item() / alpha
 
 
-def test_qr_q_beta_of_a_known_distribution():
+@pytest.mark.parametrize("name", QR_ALGOS)
+def test_qr_q_beta_of_a_known_distribution(name):
     """Q_beta of the staircase at N fixed fractions, for N(0, 1): CVaR_0.25 = -1.2711 and Wang's
     distorted mean (Phi^-1(beta(U)) = Phi^-1(U) + eta: the mean is eta), within an error that shrinks with N."""
-    algo = load_algo("sac_qr")
+    algo = load_algo(name)
     errors = {}
     for n in (10, 100, 1000):
         quantiles = PHI.icdf(algo.fixed_fractions(n).double())  # the true quantiles at tau_hat_i
         edges = torch.arange(n + 1, dtype=torch.float64) / n
         for risk, eta, exact in [("cvar", 0.25, normal_cvar(0.25)), ("wang", -0.75, -0.75), ("power", -2.0, None)]:
-            q = algo.risk_q_value(quantiles.expand(1, 1, n), algo.staircase_weights(edges, risk, eta)).item()
+            q = algo.risk_q_value(quantiles.expand(1, 1, n), staircase_weights(edges, risk, eta)).item()
             if exact is not None:
                 errors.setdefault(risk, []).append(abs(q - exact))
     for risk, errs in errors.items():
@@ -132,7 +132,7 @@ def test_qr_q_beta_of_a_known_distribution():
     assert torch.equal(algo.risk_q_value(q, None), q.mean(-1))
 
 
-@pytest.mark.parametrize("name", ["sac_fqf", "td3_fqf"])
+@pytest.mark.parametrize("name", FQF_ALGOS)
 def test_fqf_q_beta_at_unequal_fractions(name):
     """FQF's Q_beta at proposed (unequal) fractions, quantile values at the midpoints, tends to CVaR_0.25
     of N(0, 1) as the steps shrink; neutral is fqf_q_value exactly."""
@@ -160,7 +160,7 @@ def test_iqn_distorted_estimate_is_unbiased(iqn_algo, scheme, risk, eta):
     estimates = []
     for _ in range(400):
         taus, index = iqn_algo.draw_fractions(scheme, 64, 8, 128)
-        distorted = iqn_algo.row_fractions(iqn_algo.distortion(taus, risk, eta), index).double()
+        distorted = iqn_algo.row_fractions(distortion(taus, risk, eta), index).double()
         estimates.append(PHI.icdf(distorted).expand(64, 8).mean(-1))  # (64,) per-row estimates of Q_beta
     batch_means = torch.stack([e.mean() for e in estimates])  # the draws of different passes are independent
     mean, stderr = batch_means.mean().item(), batch_means.std().item() / math.sqrt(len(batch_means))
@@ -182,19 +182,19 @@ BAD_RISK = {
 
 
 @pytest.mark.parametrize("case", BAD_RISK, ids=list(BAD_RISK))
-def test_bad_risk_flags(algo, case, tiny_args):
+def test_bad_risk_flags(case):
     flags, named = BAD_RISK[case]
     values = dict(zip((f.removeprefix("--").replace("-", "_") for f in flags[::2]), flags[1::2]))
     if "risk_param" in values:
         values["risk_param"] = float(values["risk_param"])
-    with pytest.raises(algo.UserError, match=None) as error:
-        algo.check_args(algo.Args(**dict(tiny_args, **values)))
+    with pytest.raises(UserError) as error:
+        check_run_args(RunArgs(**values))
     assert named in str(error.value), str(error.value)
 
 
 def test_bad_risk_is_one_line(run_script_argv, assert_error_exit, tmp_path):
-    # one script: check_args's messages are tested above for all six, main()'s one line by test_errors.py
-    from tests.conftest import cli_flags, tiny_for
+    # from the command line, where tyro could have answered with a box: one line of ours
+    from tests.conftest import cli_flags
 
     base = cli_flags(**dict(tiny_for("sac_qr"), env="Pendulum-v1", total_timesteps=60, eval_freq=60, output_dir=str(tmp_path)))
     line = assert_error_exit(run_script_argv("sac_qr", *base, "--risk", "optimistic"), code=2)
@@ -202,19 +202,20 @@ def test_bad_risk_is_one_line(run_script_argv, assert_error_exit, tmp_path):
     assert not any(tmp_path.iterdir()), "a rejected run must not leave a run folder"
 
 
-@pytest.mark.parametrize("name", ALGOS)
-def test_risk_in_run_name_and_config(name, tmp_path):
-    from tests.conftest import tiny_for
+def test_risk_reaches_the_actor(algo, tiny_args, tmp_path):
+    """--risk changes the actor's objective and nothing before its first update: from one seed, a neutral
+    and a CVaR run have the same critic after one update, and different actors after a few."""
+    def model(risk, total):
+        run_name = f"{risk}{total}"
+        train_in_process(algo, dict(tiny_args, env="Pendulum-v1", total_timesteps=total, eval_freq=total,
+                                    learning_starts=50, output_dir=str(tmp_path), run_name=run_name, risk=risk))
+        return torch.load(tmp_path / run_name / "model.pt", weights_only=True)
 
-    algo = load_algo(name)
-    args = algo.Args(**dict(tiny_for(name), env="Pendulum-v1", total_timesteps=80, eval_freq=80,
-                            output_dir=str(tmp_path), risk="wang"))
-    result = algo.train(args)
-    run_dir = result["run_dir"]
-    assert f"__{name}__N5__s3__wang-0.75__" in run_dir, run_dir
-    with open(f"{run_dir}/config.json") as f:
-        config = json.load(f)
-    assert config["risk"] == "wang" and config["risk_param"] == -0.75
+    neutral, cvar = model("neutral", 51), model("cvar", 51)  # one update: the critic's comes first
+    for key, value in neutral["critic"].items():
+        assert torch.equal(cvar["critic"][key], value), key
+    neutral, cvar = model("neutral", 56), model("cvar", 56)
+    assert any(not torch.equal(cvar["actor"][key], value) for key, value in neutral["actor"].items())
 
 
 # ---------------------------------------------------------------------------------------------
