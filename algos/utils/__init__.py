@@ -10,7 +10,7 @@
     calibration  the critic's return distribution against rollouts (--calibration-episodes)
     risk         the distortions of fractions (--risk) and their inverses
     tracking     Weights & Biases (--track)
-    naming       the setting label of a run's folder (no torch: bench/plot.py reads it)
+    naming       the setting label of a run's folder (no torch: bench/plot_runs.py reads it)
 
 No module here imports a script. The stochastic-task wrappers are in tasks/stochastic.py.
 """

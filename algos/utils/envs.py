@@ -12,15 +12,15 @@ from utils.checks import UserError
 
 
 def make_env(env_id: str, render_mode: Optional[str] = None, **noise) -> gym.Env:
-    """gym.make with the Bullet ids registered; a user mistake becomes a UserError. render_mode goes
+    """gym.make, with the Bullet ids registered when one is asked for; a user mistake becomes a UserError. render_mode goes
     to gym.make (algos/evaluate.py --video records with "rgb_array"); noise, the NOISE_FLAGS' values,
     makes the task stochastic (make_stochastic)."""
-    try:
-        import pybullet_envs_gymnasium  # noqa: F401  (registers HopperBulletEnv-v0 and friends)
-    except ImportError:  # only the Bullet tasks need it (a GPU image may lack pybullet)
-        bullet_missing = True
-    else:
-        bullet_missing = False
+    bullet_missing = False
+    if "Bullet" in env_id:  # only the Bullet tasks need pybullet (a GPU node may lack it)
+        try:
+            import pybullet_envs_gymnasium  # noqa: F401  (registers HopperBulletEnv-v0 and friends)
+        except ImportError:
+            bullet_missing = True
     try:
         # only when asked: a custom env class need not take render_mode
         env = gym.make(env_id, **({"render_mode": render_mode} if render_mode else {}))

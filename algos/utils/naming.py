@@ -1,6 +1,6 @@
 """How a run is named: its setting label, the flags of its config that change the task or what it
-optimises. One spelling for the run folders (utils.run), algos/evaluate.py, bench/sweep.py and
-bench/plot.py. Light to import: no torch."""
+optimises. One spelling for the run folders (utils.run), algos/evaluate.py and bench/plot_runs.py.
+Light to import: no torch."""
 
 from tasks.stochastic import NOISE_FLAGS
 
