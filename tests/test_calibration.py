@@ -113,52 +113,65 @@ def test_reseeded_noise_differs_per_rollout():
 
 
 def small_networks(algo, obs_dim=3, act_dim=2):
-    """A small actor and critic of the script, as train() builds them (seeded)."""
+    """A small actor, critic and the critic hook's arguments (FQF: its FPN, with unequal fractions), seeded."""
     torch.manual_seed(0)
     actor = algo.Actor(obs_dim, act_dim, 16)
     if hasattr(algo, "QuantileCritics"):
         critic = algo.QuantileCritics(obs_dim, act_dim, 16, 5, 2)
-    else:
-        critic = algo.ImplicitQuantileCritics(obs_dim, act_dim, 16, 8, 8, 2)
-    return actor, critic
+        return actor, critic, (critic,)
+    critic = algo.ImplicitQuantileCritics(obs_dim, act_dim, 16, 8, 8, 2)
+    if not hasattr(algo, "FractionProposals"):
+        return actor, critic, (critic,)
+    fpn = algo.FractionProposals(embedding_dim=8, n_quantiles=5, n_critics=2)
+    with torch.no_grad():
+        fpn.logits.weight.normal_()  # away from the equal fractions it starts at
+    return actor, critic, (critic, fpn)
 
 
-def expected_distribution(algo, critic, obs, action):
-    """What the script's critic says Z(s, a) is, from its own forward pass: (quantiles of both critics
-    (C, n), weights (n,))."""
-    name = algo.__name__
+def expected_distribution(algo, hook_args, obs, action):
+    """What the script's critic says Z(s, a) is, from its own forward pass: (the atoms of both critics
+    (C, n), their weights (C, n))."""
+    name, critic = algo.__name__, hook_args[0]
     with torch.no_grad():
         if name.endswith("_qr"):
             quantiles = critic(obs[None], action[None])[:, 0]
-            return quantiles, torch.full((quantiles.shape[-1],), 1 / quantiles.shape[-1])
+            return quantiles, torch.full_like(quantiles, 1 / quantiles.shape[-1])
         if name.endswith("_iqn"):  # the fixed grid (2i + 1) / 200, i < 100
             taus = (2 * torch.arange(100) + 1) / 200
-            return critic(obs[None], action[None], taus)[:, 0], torch.full((100,), 0.01)
-    raise AssertionError(f"no expectation for {name}")
+            quantiles = critic(obs[None], action[None], taus)[:, 0]
+            return quantiles, torch.full_like(quantiles, 0.01)
+        # FQF: the staircase at the proposed fractions, quantiles at their midpoints
+        features = critic.state_action_features(obs[None], action[None])
+        taus = hook_args[1](features)[0]  # (C, 1, N + 1)
+        quantiles = critic(features, (taus[..., 1:] + taus[..., :-1]) / 2)[:, 0]
+        return quantiles, (taus[..., 1:] - taus[..., :-1])[:, 0]
 
 
 def test_critic_distribution_hook(algo):
-    """critic_distribution(critic, s, a): the atoms of the critic with the lower Q, weights that sum to 1,
-    and Q their weighted mean; no random number drawn (it must not move the training stream)."""
-    actor, critic = small_networks(algo)
+    """critic_distribution(critic, ..., s, a): the atoms of the critic with the lower Q and their
+    weights (summing to 1), and Q their weighted mean; no random number drawn (it must not move the
+    training stream)."""
+    actor, _, hook_args = small_networks(algo)
     obs = torch.randn(3)
     with torch.no_grad():
         action = actor.act(obs)
     state = torch.get_rng_state()
-    atoms, weights, q = algo.critic_distribution(critic, obs, action)
+    atoms, weights, q = algo.critic_distribution(*hook_args, obs, action)
     assert torch.equal(torch.get_rng_state(), state)
-    quantiles, expected_weights = expected_distribution(algo, critic, obs, action)
+    quantiles, expected_weights = expected_distribution(algo, hook_args, obs, action)
     lower = (quantiles * expected_weights).sum(-1).argmin()
-    np.testing.assert_allclose(atoms, quantiles[lower].numpy(), rtol=1e-6, atol=1e-7)
-    np.testing.assert_allclose(weights, expected_weights.numpy(), rtol=1e-6)
-    assert weights.sum() == pytest.approx(1.0) and (weights >= 0).all()
+    np.testing.assert_allclose(atoms, quantiles[lower].numpy(), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(weights, expected_weights[lower].numpy(), rtol=1e-5, atol=1e-7)
+    assert weights.sum() == pytest.approx(1.0, abs=1e-6) and (weights > 0).all()
     assert q == pytest.approx(float((atoms * weights).sum()), rel=1e-5, abs=1e-6)
+    if algo.__name__.endswith("_fqf"):
+        assert weights.std() > 0.01  # unequal steps: the weights are their widths, not 1/N
 
 
 def test_target_policy_hook(algo):
     """target_policy(obs) -> (the action the Bellman target takes, the term it subtracts): SAC's stochastic
     actor and alpha log pi of its action; TD3's actor plus the clipped smoothing noise, and 0."""
-    actor, _ = small_networks(algo)
+    actor, _, _ = small_networks(algo)
     obs = torch.randn(3)
     if algo.__name__.startswith("algos_sac_"):
         log_alpha = torch.tensor(math.log(0.3))

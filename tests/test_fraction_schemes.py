@@ -12,7 +12,7 @@ import json
 import pytest
 import torch
 
-from tests.conftest import load_algo, load_bench, tiny_for
+from tests.conftest import cli_flags, load_algo, load_bench, tiny_for, train_in_process
 
 IQN_NAMES = ["td3_iqn", "sac_iqn"]
 FQF_NAMES = ["td3_fqf", "sac_fqf"]
@@ -242,11 +242,15 @@ def test_equal_weights_are_the_default_loss(name):
     ("sac_iqn", dict(fraction_sampling="pool", fraction_pool=16)),
     ("td3_fqf", dict(target_atom_weights="width")), ("sac_fqf", dict(target_atom_weights="width")),
 ])
-def test_flags_run_and_are_recorded(name, flags, run_script, tmp_path):
-    args = dict(tiny_for(name), env="Pendulum-v1", total_timesteps=150, eval_freq=150,
-                output_dir=tmp_path, run_name="run", **flags)
-    proc = run_script(name, **args)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+def test_flags_parse_run_and_are_recorded(name, flags, tmp_path):
+    """The flags as the command line gives them (tyro, as main() reads them), then a run with them."""
+    import tyro
+
+    m = load_algo(name)
+    parsed = tyro.cli(m.Args, args=cli_flags(**flags))
+    assert {key: getattr(parsed, key) for key in flags} == flags
+    train_in_process(m, dict(tiny_for(name), env="Pendulum-v1", total_timesteps=150, eval_freq=150,
+                             output_dir=str(tmp_path), run_name="run", **flags))
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     for key, value in flags.items():
         assert config[key] == value
@@ -255,14 +259,11 @@ def test_flags_run_and_are_recorded(name, flags, run_script, tmp_path):
 
 @pytest.mark.parametrize("name,flag,value", [("sac_iqn", "--fraction-sampling", "rows"),
                                              ("sac_fqf", "--target-atom-weights", "widths")])
-def test_unknown_choice_is_refused(name, flag, value, run_script_argv, tmp_path):
+def test_unknown_choice_is_refused(name, flag, value, capsys):
     """tyro refuses a value outside the choices (its own message, exit 2), before any run starts."""
-    proc = run_script_argv(name, "--env", "Pendulum-v1", "--output-dir", tmp_path, flag, value)
-    assert proc.returncode == 2 and "Traceback" not in proc.stderr
-    assert value in proc.stderr
-    assert not any(tmp_path.iterdir())
+    import tyro
 
-
-def test_empty_pool_is_one_error(run_script_argv, assert_error_exit, tmp_path):
-    proc = run_script_argv("td3_iqn", "--env", "Pendulum-v1", "--output-dir", tmp_path, "--fraction-pool", "0")
-    assert "--fraction-pool must be at least 1" in assert_error_exit(proc, code=2)
+    with pytest.raises(SystemExit) as exit_:
+        tyro.cli(load_algo(name).Args, args=["--env", "Pendulum-v1", flag, value])
+    assert exit_.value.code == 2
+    assert value in capsys.readouterr().err

@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from tests.conftest import load_algo
+from utils.compile import maybe_compile
 
 IQN_NAMES = ["td3_iqn", "sac_iqn"]
 FQF_NAMES = ["td3_fqf", "sac_fqf"]
@@ -315,7 +316,7 @@ def test_fqf_critic_is_its_formula_compiled_or_not(name):
     torch.testing.assert_close(critic(features, taus), expected)
 
     results = []
-    for quantile_fn in [critic, m.maybe_compile(critic, True)]:
+    for quantile_fn in [critic, maybe_compile(critic, True)]:
         critic.zero_grad()
         out = quantile_fn(critic.state_action_features(obs, action), taus)
         (out * torch.linspace(-1, 1, out.numel()).view_as(out)).sum().backward()
