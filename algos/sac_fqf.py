@@ -56,7 +56,7 @@ import torch.nn.functional as F
 from utils import checks
 from utils.buffer import ReplayBuffer
 from utils.calibration import Calibration
-from utils.compile import compiled_kernel, maybe_compile
+from utils.compile import compile_update, compiled_kernel
 from utils.envs import to_env_action
 from utils.ensemble import EnsembleLinear, frozen_view
 from utils.risk import staircase_weights
@@ -425,7 +425,7 @@ def train(args: Args) -> dict:
     critic_target = ImplicitQuantileCritics(*critic_dims).to(device)
     critic_target.load_state_dict(critic.state_dict())
     critic_target.requires_grad_(False)
-    capturable = device.type == "cuda"  # optimiser state on the GPU: no sync per step, and CUDA graphs capture it
+    capturable = args.compile and device.type == "cuda"  # optimiser state on the GPU, for the CUDA graphs
     actor_opt = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, capturable=capturable)
     critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, capturable=capturable)
     fpn = FractionProposals(args.embedding_dim, args.n_quantiles, args.n_critics).to(device)
@@ -442,8 +442,8 @@ def train(args: Args) -> dict:
                      embedding_dim=args.embedding_dim, n_cosines=args.n_cosines, actor=actor, critic=critic, fpn=fpn)  # model.pt: what algos/evaluate.py rebuilds them from
     writer, nonfinite, risk_param = run.writer, run.nonfinite, run.risk_param
 
-    # The update: three plain functions of the method, compiled whole under --compile (on a GPU as
-    # CUDA graphs). The batch is sampled outside them; they return device tensors, read only to log.
+    # The update: three plain functions of the method, compiled whole under --compile (on a GPU each
+    # one CUDA graph). The batch is sampled outside them; they return device tensors, read only to log.
     huber_terms = compiled_kernel(quantile_huber_terms, args.compile)
     critic_params, target_params = list(critic.parameters()), list(critic_target.parameters())
     frozen_critic = frozen_view(critic)
@@ -513,8 +513,8 @@ def train(args: Args) -> dict:
         """Polyak averaging theta' <- theta' + tau (theta - theta'), one fused op over all parameters."""
         torch._foreach_lerp_(target_params, critic_params, args.tau)
 
-    cuda_graphs = args.compile and device.type == "cuda"
-    update_critic, update_actor, update_target = (maybe_compile(fn, args.compile, cuda_graphs)
+    # --compile: each compiled; on CUDA each then captured whole as one CUDA graph (utils.compile)
+    update_critic, update_actor, update_target = (compile_update(fn, args.compile, device)
                                                   for fn in (update_critic, update_actor, update_target))
 
     fractions = None  # the last batch's proposed fractions, for the histogram at each evaluation
@@ -522,10 +522,8 @@ def train(args: Args) -> dict:
     def update(step):
         nonlocal fractions
         batch = rb.sample(args.batch_size)
-        if cuda_graphs:  # the graphs' outputs of the last step are read by now: their memory may be reused
-            torch.compiler.cudagraph_mark_step_begin()
         critic_loss, frac_loss, inner_taus, (q_mean, entropy, spread) = update_critic(*batch)
-        fractions = inner_taus.clone()  # kept for the histogram: a CUDA graph's output lives one step
+        fractions = inner_taus.clone()  # kept for the histogram: a CUDA graph's output lives until its next replay
         actor_loss, alpha_loss = update_actor(batch[0])
         update_target()
         nonfinite.record(step, critic_loss, frac_loss, actor_loss)

@@ -50,7 +50,7 @@ import torch.nn.functional as F
 from utils import checks
 from utils.buffer import ReplayBuffer
 from utils.calibration import Calibration
-from utils.compile import compiled_kernel, maybe_compile
+from utils.compile import compile_update, compiled_kernel
 from utils.envs import to_env_action
 from utils.ensemble import EnsembleLinear, frozen_view
 from utils.forced_fractions import fraction_sampler, parse_tau_sampling
@@ -395,7 +395,7 @@ def train(args: Args) -> dict:
                                             args.n_critics).to(device)
     critic_target.load_state_dict(critic.state_dict())
     critic_target.requires_grad_(False)
-    capturable = device.type == "cuda"  # optimiser state on the GPU: no sync per step, and CUDA graphs capture it
+    capturable = args.compile and device.type == "cuda"  # optimiser state on the GPU, for the CUDA graphs
     actor_opt = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, capturable=capturable)
     critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, capturable=capturable)
     target_entropy = -float(act_dim)
@@ -423,8 +423,8 @@ def train(args: Args) -> dict:
                      embedding_dim=args.embedding_dim, n_cosines=args.n_cosines, actor=actor, critic=critic)  # model.pt: what algos/evaluate.py rebuilds them from
     writer, nonfinite = run.writer, run.nonfinite
 
-    # The update: three plain functions of the method, compiled whole under --compile (on a GPU as
-    # CUDA graphs). The batch is sampled outside them; they return device tensors, read only to log.
+    # The update: three plain functions of the method, compiled whole under --compile (on a GPU each
+    # one CUDA graph). The batch is sampled outside them; they return device tensors, read only to log.
     huber_terms = compiled_kernel(quantile_huber_terms, args.compile)
     critic_params, target_params = list(critic.parameters()), list(critic_target.parameters())
     frozen_critic = frozen_view(critic)
@@ -470,14 +470,12 @@ def train(args: Args) -> dict:
         """Polyak averaging theta' <- theta' + tau (theta - theta'), one fused op over all parameters."""
         torch._foreach_lerp_(target_params, critic_params, args.tau)
 
-    cuda_graphs = args.compile and device.type == "cuda"
-    update_critic, update_actor, update_target = (maybe_compile(fn, args.compile, cuda_graphs)
+    # --compile: each compiled; on CUDA each then captured whole as one CUDA graph (utils.compile)
+    update_critic, update_actor, update_target = (compile_update(fn, args.compile, device)
                                                   for fn in (update_critic, update_actor, update_target))
 
     def update(step):
         batch = rb.sample(args.batch_size)
-        if cuda_graphs:  # the graphs' outputs of the last step are read by now: their memory may be reused
-            torch.compiler.cudagraph_mark_step_begin()
         critic_loss, q_mean = update_critic(*batch)
         actor_loss, alpha_loss = update_actor(batch[0])
         update_target()

@@ -35,7 +35,7 @@ import torch.nn as nn
 from utils import checks
 from utils.buffer import ReplayBuffer
 from utils.calibration import Calibration
-from utils.compile import compiled_kernel, maybe_compile
+from utils.compile import compile_update, compiled_kernel
 from utils.envs import to_env_action
 from utils.ensemble import EnsembleLinear, frozen_view
 from utils.risk import staircase_weights
@@ -266,7 +266,7 @@ def train(args: Args) -> dict:
     critic_target = QuantileCritics(obs_dim, act_dim, args.hidden_dim, args.n_quantiles, args.n_critics).to(device)
     critic_target.load_state_dict(critic.state_dict())
     critic_target.requires_grad_(False)
-    capturable = device.type == "cuda"  # optimiser state on the GPU: no sync per step, and CUDA graphs capture it
+    capturable = args.compile and device.type == "cuda"  # optimiser state on the GPU, for the CUDA graphs
     actor_opt = torch.optim.Adam(actor.parameters(), lr=args.learning_rate, capturable=capturable)
     critic_opt = torch.optim.Adam(critic.parameters(), lr=args.learning_rate, capturable=capturable)
     taus = fixed_fractions(args.n_quantiles, device)
@@ -280,8 +280,8 @@ def train(args: Args) -> dict:
                      actor=actor, critic=critic)  # model.pt: what algos/evaluate.py rebuilds them from
     writer, nonfinite = run.writer, run.nonfinite
 
-    # The update: three plain functions of the method, compiled whole under --compile (on a GPU as
-    # CUDA graphs). The batch is sampled outside them; they return device tensors, read only to log.
+    # The update: three plain functions of the method, compiled whole under --compile (on a GPU each
+    # one CUDA graph). The batch is sampled outside them; they return device tensors, read only to log.
     huber_terms = compiled_kernel(quantile_huber_terms, args.compile)
     online_params = list(critic.parameters()) + list(actor.parameters())
     target_params = list(critic_target.parameters()) + list(actor_target.parameters())
@@ -319,8 +319,8 @@ def train(args: Args) -> dict:
         """Polyak averaging theta' <- theta' + tau (theta - theta') of critics and actor, one fused op."""
         torch._foreach_lerp_(target_params, online_params, args.tau)
 
-    cuda_graphs = args.compile and device.type == "cuda"
-    update_critic, update_actor, update_target = (maybe_compile(fn, args.compile, cuda_graphs)
+    # --compile: each compiled; on CUDA each then captured whole as one CUDA graph (utils.compile)
+    update_critic, update_actor, update_target = (compile_update(fn, args.compile, device)
                                                   for fn in (update_critic, update_actor, update_target))
 
     actor_loss = None  # until the first delayed actor update
@@ -328,11 +328,9 @@ def train(args: Args) -> dict:
     def update(step):
         nonlocal actor_loss
         batch = rb.sample(args.batch_size)
-        if cuda_graphs:  # the graphs' outputs of the last step are read by now: their memory may be reused
-            torch.compiler.cudagraph_mark_step_begin()
         critic_loss, q_mean = update_critic(*batch)
         if step % args.policy_delay == 0:
-            actor_loss = update_actor(batch[0]).clone()  # kept for logging: a CUDA graph's output lives one step
+            actor_loss = update_actor(batch[0]).clone()  # kept for logging: a CUDA graph's output lives until its next replay
             update_target()
             nonfinite.record(step, critic_loss, actor_loss)
         else:

@@ -87,7 +87,8 @@ class RunArgs:
     cuda: bool = True
     """use the GPU when there is one"""
     compile: bool = True
-    """torch.compile the whole update, as CUDA graphs on a GPU (a one-off 30-90 s, then faster steps)"""
+    """torch.compile the update functions; on a GPU each is then captured whole (forward, backward,
+    optimiser step) as one CUDA graph (a one-off 30-90 s of compiling, then faster steps)"""
     threads: int = 0
     """torch CPU threads (0: torch's default, one per core)"""
     progress: bool = True
