@@ -26,8 +26,8 @@ def test_videos_of_every_second_evaluation_and_same_evaluations(read_eval_csv, t
     assert [r[:3] for r in rows[True]] == [r[:3] for r in rows[False]]  # rendering changes no episode
     assert not (runs[False] / "videos").exists()
     videos = sorted(p.name for p in (runs[True] / "videos").iterdir())
-    # evaluations at 100, 200, 300 of 2 episodes each: the 1st and the 3rd are recorded, their first
-    # episode each, the recorder's episodes 0 and 4 (2 an evaluation)
+    # evaluations at 100, 200, 300 of 2 episodes each: the 1st and the 3rd are recorded, the first
+    # episode of each, which the recorder counts as its episodes 0 and 4
     assert videos == ["eval-step100-episode-0.mp4", "eval-step300-episode-4.mp4"]
     for row, video in zip([rows[True][0], rows[True][2]], videos):
         path = runs[True] / "videos" / video
