@@ -5,12 +5,14 @@
     envs         make_env (Box checks, Bullet ids, stochastic tasks), to_env_action, evaluate
     buffer       the replay buffer
     checkpoint   atomic saves, checkpoint.pt loading, the random states
-    compile      maybe_compile (torch.compile with a fallback to eager)
+    compile      compile_update (torch.compile; on CUDA each update one captured CUDA graph), fallbacks
     ensemble     EnsembleLinear (the twin critics as one batched module), frozen_view
     calibration  the critic's return distribution against rollouts (--calibration-episodes)
     risk         the distortions of fractions (--risk) and their inverses
     tracking     Weights & Biases (--track)
     naming       the setting label of a run's folder (no torch: bench/plot_runs.py reads it)
+    checks       UserError (one `error:` line, exit 2) and the checks of the flags
+    forced_fractions  IQN's --tau-sampling distributions of the training and target fractions
 
 No module here imports a script. The stochastic-task wrappers are in tasks/stochastic.py.
 """
