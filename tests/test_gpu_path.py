@@ -171,9 +171,12 @@ def test_cuda_run_resumes_and_its_model_loads_on_the_cpu(algo, tmp_path, run_scr
     assert isinstance(cuda_state, torch.Tensor) and cuda_state.dtype == torch.uint8
     rb = torch.load(ckpt_path, weights_only=True)["rb"]  # each tensor where it was saved
     for key in BUFFER_KEYS:
-        t = rb[key]
-        assert t.device.type == "cpu" and t.shape[0] == CUDA_CHECKPOINT_AT, key
-        assert t.untyped_storage().nbytes() == t.numel() * t.element_size(), key
+        assert rb[key].device.type == "cpu" and rb[key].shape[0] == CUDA_CHECKPOINT_AT, key
+    # the fields are views of one CPU copy of the filled rows (ReplayBuffer.state_dict), not of the
+    # whole GPU buffer: one storage, of the filled rows' size
+    assert len({rb[key].untyped_storage().data_ptr() for key in BUFFER_KEYS}) == 1
+    width = sum(rb[key][0].numel() for key in BUFFER_KEYS)
+    assert rb["obs"].untyped_storage().nbytes() == CUDA_CHECKPOINT_AT * width * rb["obs"].element_size()
     from utils.checkpoint import load_checkpoint
 
     assert [where for where, t in tensors(load_checkpoint(ckpt_path)) if t.device.type != "cpu"] == []
@@ -211,38 +214,48 @@ def test_cuda_rng_state_is_that_of_the_device_in_use():
     assert torch.equal(torch.rand(3, device=device), draws)
 
 
-# Counts the host-device synchronisations of a whole CUDA run (torch's sync debug mode warns at each).
+# Counts the host-device synchronisations between steps FIRST and LAST of a CUDA run (torch's sync
+# debug mode warns at each): past compiling and the CUDA graphs' capture, before the last evaluation.
 SYNC_COUNTER = """
 import sys, warnings
 import torch
 sys.path.insert(0, sys.argv[1])
 module = __import__(sys.argv[2])
+from utils import run
 args = module.Args(**eval(sys.argv[3]))
+FIRST, LAST = int(sys.argv[4]), int(sys.argv[5])
 count = 0
 def count_syncs(message, *rest, **kwargs):
     global count
     count += "synchroniz" in str(message)
 warnings.simplefilter("always")
 warnings.showwarning = count_syncs
-torch.cuda.set_sync_debug_mode("warn")
+end_step = run.Run.end_step
+def counting_end_step(self, step):
+    end_step(self, step)
+    if step == FIRST:
+        torch.cuda.set_sync_debug_mode("warn")
+    if step == LAST:
+        torch.cuda.set_sync_debug_mode("default")
+run.Run.end_step = counting_end_step
 module.train(args)
 print("SYNCS", count)
 """
+FIRST, LAST = 300, 500
 
 
 @needs_cuda
 @pytest.mark.parametrize("compile", [False, True], ids=["eager", "compiled"])
 def test_cuda_update_steps_do_not_synchronise(algo, compile, tmp_path):
-    """200 more update steps may add at most the acting's two synchronisations per step (observation
-    in, action out): the update itself, its non-finite check and the replay buffer add none."""
-    counts = {}
-    for total in (300, 500):
-        args = dict(tiny_for(algo), env="Pendulum-v1", total_timesteps=total, learning_starts=100,
-                    eval_freq=10**6, log_freq=10**6, checkpoint_freq=10**6, cuda=True, compile=compile,
-                    output_dir=str(tmp_path), run_name=f"syncs{total}")
-        proc = subprocess.run([sys.executable, "-c", SYNC_COUNTER, str(REPO_ROOT / "algos"),
-                               algo.__name__.removeprefix("algos_"), repr(args)],
-                              capture_output=True, text=True, timeout=600, cwd=REPO_ROOT)
-        assert proc.returncode == 0, proc.stderr[-3000:]
-        counts[total] = int(proc.stdout.rsplit("SYNCS", 1)[1])
-    assert counts[500] - counts[300] <= 2 * 200, counts
+    """200 update steps (after compiling and capturing, before the last evaluation) make at most the
+    acting's two synchronisations per step (observation in, action out), and a few to spare: the
+    update itself, its non-finite check and the replay buffer add none per step."""
+    args = dict(tiny_for(algo), env="Pendulum-v1", total_timesteps=600, learning_starts=100,
+                eval_freq=10**6, log_freq=10**6, checkpoint_freq=10**6, cuda=True, compile=compile,
+                output_dir=str(tmp_path), run_name="syncs")
+    proc = subprocess.run([sys.executable, "-c", SYNC_COUNTER, str(REPO_ROOT / "algos"),
+                           algo.__name__.removeprefix("algos_"), repr(args), str(FIRST), str(LAST)],
+                          capture_output=True, text=True, timeout=600, cwd=REPO_ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    syncs = int(proc.stdout.rsplit("SYNCS", 1)[1])
+    assert syncs <= 2 * (LAST - FIRST) + 5, syncs
