@@ -333,7 +333,13 @@ class Run:
 def main(train, Args):
     """A script's command line: its Args from the flags, train(args), and the exit status:
     0 done, 2 a user's mistake (one `error:` line), 1 a non-finite loss, 130 interrupted (Ctrl-C);
-    the outputs written so far are kept in every case."""
+    the outputs written so far are kept in every case. Args.REFUSED (flag -> why), where a script
+    has it: the sibling scripts' flags it refuses with one line (an expected-value agent's quantiles)."""
+    for arg in sys.argv[1:]:
+        flag = arg.split("=", 1)[0]
+        if flag in getattr(Args, "REFUSED", {}):
+            print(f"error: {flag} does not apply to {Path(sys.argv[0]).stem}: {Args.REFUSED[flag]}", file=sys.stderr)
+            sys.exit(2)
     args = tyro.cli(Args)
     try:
         result = train(args)
