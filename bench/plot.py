@@ -10,10 +10,16 @@ and writes into FIGDIR (default the first DIR/plots/):
   evaluation episodes), the line the mean over seeds and the band one standard deviation over seeds
   (numpy's std, ddof=0), on the steps every seed has:
   - <env>__<td3|sac>__N<n>__fractions.png: the three fraction strategies, fixed (QR), sampled (IQN),
-    learned (FQF), for one base algorithm and N (the paper's Ant figure);
-  - <env>__<algo>__resolutions.png: N = 7, 51, 100 for one algorithm (the paper's Hopper figure);
-  - <env>__N<n>__td3_vs_sac.png: TD3 against SAC, one panel per fraction strategy;
-- summary.csv / summary.md: per (environment, algorithm, N), over seeds: the final evaluation
+    learned (FQF), for one base algorithm and N (the paper's Ant figure), and the base algorithm's
+    expected-value agent (td3.py, sac.py: no N, the same curve in each N's figure), dashed black,
+    labelled e.g. "sac (expected value)";
+  - <env>__<algo>__resolutions.png: N = 7, 51, 100 for one algorithm (the paper's Hopper figure;
+    none for an expected-value agent);
+  - <env>__N<n>__td3_vs_sac.png: TD3 against SAC, one panel per fraction strategy and one of the
+    expected-value agents (<env>__td3_vs_sac.png, that panel alone, where the environment has no run
+    with N);
+- summary.csv / summary.md: per (environment, algorithm, N; N "-" for an expected-value agent, in
+  every table), over seeds: the final evaluation
   return (the last row of eval.csv), the best one (the highest row), and the wall time of a run
   (summary.json), each as mean and std;
 - runs.csv / runs.md: one row per run, the seeds one by one: its first evaluation (the untrained
@@ -28,11 +34,13 @@ and writes into FIGDIR (default the first DIR/plots/):
   environments on normalised scores:
   - iqm.csv / iqm.md: the interquartile mean over seeds per algorithm and N with its stratified
     bootstrap 95% confidence interval; <env>__iqm.png;
-  - <env>__N<n>__performance_profile.png: the fraction of runs scoring above tau, per algorithm,
-    with bootstrap 95% bands;
+  - <env>__N<n>__performance_profile.png: the fraction of runs scoring above tau, per algorithm
+    (the expected-value agents in each N's), with bootstrap 95% bands (<env>__performance_profile.png
+    where no run has N);
   - probability_of_improvement.csv / .md and <env>__<td3|sac>__N<n>__probability_of_improvement.png:
     P(X > Y) (a random run of X scores above one of Y) for the three fraction strategies pairwise,
-    per base algorithm and N, with its 95% interval;
+    and of each distributional agent over its expected-value sibling (sac_qr over sac, ...), per
+    base algorithm and N, with its 95% interval;
   - across environments (files named all_envs__*): each score min-max normalised per environment,
     0 the mean first evaluation of all the environment's runs (the untrained actor), 1 the best
     evaluation of any run in it (the settings of one environment share its scale: all their runs
@@ -73,8 +81,8 @@ if str(Path(__file__).resolve().parent) not in sys.path:  # plot_*.py beside it,
     sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from plot_figures import make_figures, rliable_figures  # noqa: E402
-from plot_runs import algo_order, load_runs, missing_report  # noqa: E402
-from plot_stats import improvements_per_n, iqm_estimates, score_matrices, strategy_pairs  # noqa: E402
+from plot_runs import algo_order, load_runs, missing_report, n_order  # noqa: E402
+from plot_stats import baseline_pairs, improvements_per_n, iqm_estimates, score_matrices, strategy_pairs  # noqa: E402
 from plot_tables import iqm_rows, poi_rows, write_calibration_tables, write_rliable_tables, write_run_tables  # noqa: E402
 
 
@@ -89,7 +97,7 @@ def rliable_outputs(groups: dict, out: Path, reps: int, last_evals: int) -> list
     matrices, normalisers = score_matrices(groups, last_evals)
     for env, scores in matrices.items():
         iqm = iqm_estimates(scores, reps)
-        pairs = list(strategy_pairs(scores))
+        pairs = list(strategy_pairs(scores)) + list(baseline_pairs(scores))
         improvements = improvements_per_n(pairs, reps)
         written += rliable_figures(env, scores, iqm, pairs, improvements, out, reps, last_evals)
         iqm_table += iqm_rows(env, scores, iqm)
@@ -130,7 +138,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
 
     groups = defaultdict(list)
-    for run in sorted(finished, key=lambda r: (r.task, algo_order(r.algo), r.n_quantiles, r.seed)):
+    for run in sorted(finished, key=lambda r: (r.task, algo_order(r.algo), n_order(r.n_quantiles), r.seed)):
         groups[run.task, run.algo, run.n_quantiles].append(run)  # a setting (--risk) is an environment of its own
     groups = dict(groups)
 

@@ -1,8 +1,10 @@
 """The figures of bench/plot.py (matplotlib, Agg, PNG at 120 dpi): learning curves (the fraction
 strategies, the resolutions, TD3 against SAC, the settings of one environment), the calibration W1
 over training and return against W1, and rliable's (the IQM with its interval, performance
-profiles, the probability of improvement). Each make_* / *_figures function saves its figures and
-appends their paths to `written`. docs/plot-outputs.md describes every figure.
+profiles, the probability of improvement). An expected-value agent (td3, sac: no N) is drawn in
+every N's figure of its base algorithm, as the dashed black reference. Each make_* / *_figures
+function saves its figures and appends their paths to `written`. docs/plot-outputs.md describes
+every figure.
 """
 
 import sys
@@ -14,11 +16,13 @@ import numpy as np
 if str(Path(__file__).resolve().parent) not in sys.path:  # its siblings, however it is loaded
     sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from plot_runs import BASES, STRATEGIES, algo_order, calibrated, calibration_score, final_score, split_algo  # noqa: E402
+from plot_runs import (BASES, EXPECTED_VALUE, STRATEGIES, algo_label, algo_order, calibrated, calibration_score,  # noqa: E402
+                       final_score, n_order, n_part, split_algo)
 from plot_stats import ALL_ENVS, curve_over_seeds, profile_estimates  # noqa: E402
 
 STRATEGY_COLORS = {"qr": "tab:blue", "iqn": "tab:orange", "fqf": "tab:green"}
 BASE_COLORS = {"td3": "tab:red", "sac": "tab:purple"}
+BASELINE_COLOR = "black"  # the expected-value agent (td3, sac), dashed in the learning curves
 BAND = "mean over seeds ± 1 std"
 
 
@@ -38,9 +42,9 @@ def seeds_label(n: int) -> str:
 
 
 def label(key) -> str:
-    """An (algo, N) entry of a score matrix: 'sac_qr N=7'."""
+    """An (algo, N) entry of a score matrix: 'sac_qr N=7'; 'sac (expected value)' without N."""
     algo, n = key
-    return f"{algo} N={n}"
+    return algo_label(algo) if n is None else f"{algo} N={n}"
 
 
 def save(fig, path: Path, written: list):
@@ -75,27 +79,31 @@ def finish_axes(ax, title, missing=()):
 
 def make_figures(groups: dict, out: Path, last_evals: int = 5) -> list:
     """Every figure of out/ (not rliable/'s): per environment its fraction strategies, resolutions,
-    TD3 against SAC and calibration figures, then the settings figures; returns the files written."""
+    TD3 against SAC and calibration figures, then the settings figures; returns the files written.
+    The expected-value agents (no N) are drawn in each N's fractions and TD3-against-SAC figure."""
     plt = pyplot()
     written = []
     envs = sorted({env for env, _, _ in groups})
-    ns = sorted({n for _, _, n in groups})
+    all_ns = sorted({n for _, _, n in groups}, key=n_order)  # None (no N) first
+    ns = [n for n in all_ns if n is not None]
     algos = sorted({algo for _, algo, _ in groups}, key=algo_order)
     for env in envs:
-        # the three fraction strategies, per base algorithm and N
+        # the three fraction strategies and the expected-value agent, per base algorithm and N
         for base in BASES:
             for n in ns:
                 present = [s for s in STRATEGIES if (env, f"{base}_{s}", n) in groups]
                 if not present:
                     continue
                 fig, ax = plt.subplots(figsize=(6, 4))
+                if (env, base, None) in groups:
+                    draw(ax, groups[env, base, None], algo_label(base), BASELINE_COLOR, "--")
                 for s in present:
                     draw(ax, groups[env, f"{base}_{s}", n], STRATEGIES[s], STRATEGY_COLORS[s])
                 missing = [f"{base}_{s}" for s in STRATEGIES if s not in present]
                 finish_axes(ax, f"{env}, {BASES[base]}, N = {n}: fraction strategies\n({BAND})", missing)
                 save(fig, out / f"{env}__{base}__N{n}__fractions.png", written)
                 plt.close(fig)
-        # the resolutions, per algorithm
+        # the resolutions, per algorithm (one with no N has none)
         for algo in algos:
             present = [n for n in ns if (env, algo, n) in groups]
             if not present:
@@ -107,21 +115,29 @@ def make_figures(groups: dict, out: Path, last_evals: int = 5) -> list:
             finish_axes(ax, f"{env}, {algo}: resolutions\n({BAND})", [f"N = {n}" for n in ns if n not in present])
             save(fig, out / f"{env}__{algo}__resolutions.png", written)
             plt.close(fig)
-        # TD3 against SAC, one panel per fraction strategy
-        for n in ns:
-            panels = [s for s in STRATEGIES if any((env, f"{b}_{s}", n) in groups for b in BASES)]
-            if not panels:
+        # TD3 against SAC, one panel per fraction strategy, and one of the expected-value agents (in
+        # each N's figure; alone, <env>__td3_vs_sac.png, where the environment has no run with N)
+        baselines = [b for b in BASES if (env, b, None) in groups]
+        env_ns = [n for n in ns if any(e == env for e, _, m in groups if m == n)] or ([None] if baselines else [])
+        for n in env_ns:
+            panels = [s for s in STRATEGIES if n is not None and any((env, f"{b}_{s}", n) in groups for b in BASES)]
+            panels = ([None] if baselines else []) + panels
+            if not panels:  # only algorithms outside the grid at this N
                 continue
             fig, axes = plt.subplots(1, len(panels), figsize=(max(6, 5 * len(panels)), 4.3), squeeze=False)
             for ax, s in zip(axes[0], panels):
-                for base in BASES:
-                    if (env, f"{base}_{s}", n) in groups:
-                        draw(ax, groups[env, f"{base}_{s}", n], f"{base}_{s}", BASE_COLORS[base])
-                finish_axes(ax, STRATEGIES[s], [f"{b}_{s}" for b in BASES if (env, f"{b}_{s}", n) not in groups])
-            fig.suptitle(f"{env}, N = {n}: TD3 against SAC\n({BAND})", fontsize=11)
-            save(fig, out / f"{env}__N{n}__td3_vs_sac.png", written)
+                names = list(BASES) if s is None else [f"{b}_{s}" for b in BASES]
+                for base, name in zip(BASES, names):
+                    if (env, name, None if s is None else n) in groups:
+                        draw(ax, groups[env, name, None if s is None else n], algo_label(name), BASE_COLORS[base],
+                             "--" if s is None else "-")
+                finish_axes(ax, EXPECTED_VALUE if s is None else STRATEGIES[s],
+                            [a for a in names if (env, a, None if s is None else n) not in groups])
+            where = "" if n is None else f", N = {n}"
+            fig.suptitle(f"{env}{where}: TD3 against SAC\n({BAND})", fontsize=11)
+            save(fig, out / f"{env}{n_part(n)}__td3_vs_sac.png", written)
             plt.close(fig)
-        calibration_figures(groups, env, algos, ns, out, written, last_evals)
+        calibration_figures(groups, env, algos, all_ns, out, written, last_evals)
     settings_figures(groups, out, written)
     return written
 
@@ -135,7 +151,7 @@ def settings_figures(groups: dict, out: Path, written: list):
     by_setting = defaultdict(dict)  # (env, algo, n) -> {setting: runs}
     for (_, algo, n), runs in groups.items():
         by_setting[runs[0].env, algo, n][runs[0].setting] = runs
-    for (env, algo, n), settings in sorted(by_setting.items(), key=lambda kv: (kv[0][0], algo_order(kv[0][1]), kv[0][2])):
+    for (env, algo, n), settings in sorted(by_setting.items(), key=lambda kv: (kv[0][0], algo_order(kv[0][1]), n_order(kv[0][2]))):
         if len(settings) < 2:
             continue
         names = sorted(settings)
@@ -143,13 +159,14 @@ def settings_figures(groups: dict, out: Path, written: list):
         fig, axes = plt.subplots(1, 2 if with_w1 else 1, figsize=(11 if with_w1 else 6, 4.3), squeeze=False)
         for i, name in enumerate(names):
             draw(axes[0, 0], settings[name], name or "default", f"C{i % 10}")
-        finish_axes(axes[0, 0], f"{env}, {algo}, N = {n}: settings\n(mean over seeds ± 1 std)")
+        where = "" if n is None else f", N = {n}"
+        finish_axes(axes[0, 0], f"{env}, {algo}{where}: settings\n(mean over seeds ± 1 std)")
         if with_w1:
             ax = axes[0, 1]
             for i, name in enumerate(names):
                 draw_calibration(ax, settings[name], name or "default", f"C{i % 10}")
             finish_calibration_axes(ax, "calibration W1 of the critic's Z(s0, a0) to its rollouts", 8)
-        save(fig, out / f"{env}__{algo}__N{n}__settings.png", written)
+        save(fig, out / f"{env}__{algo}{n_part(n)}__settings.png", written)
         plt.close(fig)
 
 
@@ -188,7 +205,7 @@ def calibration_figures(groups: dict, env: str, algos: list, ns: list, out: Path
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.3))
     for i, (algo, n) in enumerate(keys):
-        draw_calibration(ax, groups[env, algo, n], f"{algo} N = {n}", f"C{i % 10}")
+        draw_calibration(ax, groups[env, algo, n], algo_label(algo, n), f"C{i % 10}")
     finish_calibration_axes(ax, f"{env}: calibration W1 of the critic's Z(s0, a0) to its rollouts\n(mean over seeds, band: one std)", 7)
     save(fig, out / f"{env}__calibration_w1.png", written)
     plt.close(fig)
@@ -196,7 +213,7 @@ def calibration_figures(groups: dict, env: str, algos: list, ns: list, out: Path
     for i, (algo, n) in enumerate(keys):
         runs = groups[env, algo, n]
         ax.scatter([calibration_score(r, last_evals) for r in runs], [final_score(r, last_evals) for r in runs],
-                   color=f"C{i % 10}", label=f"{algo} N = {n}", s=18)
+                   color=f"C{i % 10}", label=algo_label(algo, n), s=18)
     ax.set_title(f"{env}: return against calibration W1\n(one dot per run, each the mean of its last "
                  f"{last_evals} evaluations)", fontsize=10)
     ax.set_xlabel("calibration W1")
@@ -226,7 +243,8 @@ def rliable_figures(env: str, scores: dict, iqm: dict, pairs: list, improvements
     for i, key in enumerate(keys):
         point, low, high = iqm[key]
         base, strategy = split_algo(key[0])
-        ax.plot([low, high], [i, i], color=STRATEGY_COLORS.get(strategy, "gray"), linewidth=6, alpha=0.6)
+        color = BASELINE_COLOR if base and strategy is None else STRATEGY_COLORS.get(strategy, "gray")
+        ax.plot([low, high], [i, i], color=color, linewidth=6, alpha=0.6)
         ax.plot([point], [i], "k|", markersize=14)
     ax.set_yticks(range(len(keys)), [f"{label(k)} ({seeds_label(scores[k].shape[0])})" for k in keys], fontsize=8)
     ax.invert_yaxis()
@@ -237,11 +255,12 @@ def rliable_figures(env: str, scores: dict, iqm: dict, pairs: list, improvements
     save(fig, out / f"{env}__iqm.png", written)
     plt.close(fig)
 
-    # performance profiles, one figure per N (the algorithms at one resolution)
+    # performance profiles, one figure per N (the algorithms at one resolution, and the expected-value
+    # agents in each; alone, <env>__performance_profile.png, where no entry has N)
     everything = np.concatenate([v.ravel() for v in scores.values()])
     taus = np.linspace(everything.min() - 1e-9, everything.max(), 81)
-    for n in sorted({n for _, n in keys}):
-        at_n = {label(k): scores[k] for k in keys if k[1] == n}
+    for n in sorted({n for _, n in keys if n is not None}) or [None]:
+        at_n = {label(k): scores[k] for k in keys if k[1] == n or k[1] is None}
         profiles, bands = profile_estimates(at_n, taus, reps)
         fig, ax = plt.subplots(figsize=(6, 4))
         plot_utils.plot_performance_profiles(profiles, taus, performance_profile_cis=bands, ax=ax,
@@ -249,11 +268,12 @@ def rliable_figures(env: str, scores: dict, iqm: dict, pairs: list, improvements
                                              ylabel="fraction of runs with score > $\\tau$")
         # rliable draws no legend; its lines come in the order of at_n (the bands are not lines)
         ax.legend(ax.get_lines()[:len(at_n)], [f"{k} ({seeds_label(at_n[k].shape[0])})" for k in at_n], fontsize=8)
-        ax.set_title(f"{env}, N = {n}: performance profile (bootstrap 95% band)", fontsize=9)
-        save(fig, out / f"{env}__N{n}__performance_profile.png", written)
+        where = "" if n is None else f", N = {n}"
+        ax.set_title(f"{env}{where}: performance profile (bootstrap 95% band)", fontsize=9)
+        save(fig, out / f"{env}{n_part(n)}__performance_profile.png", written)
         plt.close(fig)
 
-    # probability of improvement between the fraction strategies
+    # probability of improvement between the fraction strategies, and of each over the expected-value agent
     for base in BASES:
         for n in sorted({n for b, n, _, _ in pairs if b == base}):
             names = [name for b, m, name, _ in pairs if b == base and m == n]
@@ -261,7 +281,8 @@ def rliable_figures(env: str, scores: dict, iqm: dict, pairs: list, improvements
             plot_utils.plot_probability_of_improvement(
                 {k: improvements[n, k][0] for k in names}, {k: np.array(improvements[n, k][1:]) for k in names}, ax=ax)
             ax.set_xlim(-0.02, 1.02)  # an interval [1, 1] would sit on the frame
-            fig.suptitle(f"{env}, {BASES[base]}, N = {n}: P(X > Y), bootstrap 95% CI", fontsize=10)
+            note = f"\n(Y = {base}: the {EXPECTED_VALUE} agent)" if any(k.endswith(f",{base}") for k in names) else ""
+            fig.suptitle(f"{env}, {BASES[base]}, N = {n}: P(X > Y), bootstrap 95% CI{note}", fontsize=10)
             save(fig, out / f"{env}__{base}__N{n}__probability_of_improvement.png", written)
             plt.close(fig)
     return written

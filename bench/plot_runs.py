@@ -1,6 +1,7 @@
 """Reading a sweep for bench/plot.py: its run folders as RunResult (config.json, eval.csv,
-calibration.csv, summary.json), the grid of algorithms (base algorithm x fraction strategy), a run's
-scores (the mean of its last evaluations and calibrations), and which runs asked for have not finished.
+calibration.csv, summary.json), the grid of algorithms (base algorithm x fraction strategy, and each
+base's expected-value agent, which has no N: n_quantiles None), a run's scores (the mean of its last
+evaluations and calibrations), and which runs asked for have not finished.
 
 A run's setting (its noise, forced-fraction and risk flags) is utils.naming.setting_label of its
 config.json: the spelling of its run folder's name.
@@ -23,7 +24,10 @@ from utils.naming import setting_label  # noqa: E402
 
 BASES = {"td3": "TD3", "sac": "SAC"}
 STRATEGIES = {"qr": "fixed (QR)", "iqn": "sampled (IQN)", "fqf": "learned (FQF)"}
-RUN_NAME = re.compile(r"^(?P<env>.+)__(?P<algo>[^_].*?)__N(?P<n>\d+)__s(?P<seed>\d+)$")
+EXPECTED_VALUE = "expected value"  # what the figures call a base algorithm's own agent (td3, sac): no quantiles
+NO_N = "-"  # how the tables write the N of a run without one
+# <env>__<algo>__N<n>__s<seed>, or <env>__<algo>__s<seed> for a run without N (the algorithm never "N<n>")
+RUN_NAME = re.compile(r"^(?P<env>.+)__(?P<algo>(?!N\d+__s\d+$)[^_].*?)(?:__N(?P<n>\d+))?__s(?P<seed>\d+)$")
 
 
 @dataclass
@@ -32,7 +36,7 @@ class RunResult:
 
     env: str
     algo: str
-    n_quantiles: int
+    n_quantiles: int | None  # None: an expected-value agent
     seed: int
     path: Path
     steps: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
@@ -51,7 +55,7 @@ class RunResult:
     def name(self) -> str:
         """The sweep's folder name of the run (bench/sweep.py's Run.name)."""
         env = self.env.replace(":", "_").replace("/", "_")
-        return f"{env}__{self.algo}__N{self.n_quantiles}__s{self.seed}"
+        return f"{env}__{self.algo}{n_part(self.n_quantiles)}__s{self.seed}"
 
     @property
     def task(self) -> str:
@@ -79,10 +83,12 @@ def load_runs(sweep_dir: Path) -> list:
         if config_path.exists():
             with open(config_path) as f:
                 config = json.load(f)
-            key = (config["env"], config["algo"], int(config["n_quantiles"]), int(config["seed"]))
+            n = config.get("n_quantiles")  # an expected-value agent's config has none
+            key = (config["env"], config["algo"], None if n is None else int(n), int(config["seed"]))
             setting = setting_label(config)
         elif match:
-            key, setting = (match["env"], match["algo"], int(match["n"]), int(match["seed"])), ""
+            n = None if match["n"] is None else int(match["n"])
+            key, setting = (match["env"], match["algo"], n, int(match["seed"])), ""
         else:
             continue  # not a run folder (plots/, slurm/, ...)
         run = RunResult(*key, path=path, setting=setting)
@@ -99,17 +105,43 @@ def load_runs(sweep_dir: Path) -> list:
 
 
 def split_algo(algo: str):
-    """'sac_fqf' -> ('sac', 'fqf'); (None, None) for a name outside the 2 x 3 grid."""
+    """'sac_fqf' -> ('sac', 'fqf'); 'sac' -> ('sac', None), the expected-value agent; (None, None) for
+    a name outside the grid."""
+    if algo in BASES:
+        return algo, None
     base, _, strategy = algo.partition("_")
     return (base, strategy) if base in BASES and strategy in STRATEGIES else (None, None)
 
 
 def algo_order(algo: str):
-    """The tables' and figures' order: TD3 before SAC, QR before IQN before FQF, others last."""
+    """The tables' and figures' order: TD3 before SAC, each its expected-value agent, then QR, IQN,
+    FQF; others last."""
     base, strategy = split_algo(algo)
     if base is None:
         return (2, 0, algo)
-    return (list(BASES).index(base), list(STRATEGIES).index(strategy), algo)
+    return (list(BASES).index(base), -1 if strategy is None else list(STRATEGIES).index(strategy), algo)
+
+
+def n_order(n):
+    """A sort key of N that takes None (no N: first)."""
+    return (n is not None, n or 0)
+
+
+def n_part(n) -> str:
+    """The N part of a run folder's or figure's name: '__N7'; '' without N (utils.naming.run_name)."""
+    return "" if n is None else f"__N{n}"
+
+
+def n_cell(n):
+    """N in a table: the number, or NO_N for a run without one."""
+    return NO_N if n is None else n
+
+
+def algo_label(algo: str, n=None) -> str:
+    """A curve's or entry's name: 'sac_qr N = 7'; 'sac (expected value)' for an expected-value agent."""
+    if n is None:
+        return f"{algo} ({EXPECTED_VALUE})" if split_algo(algo) == (algo, None) else algo
+    return f"{algo} N = {n}"
 
 
 def final_score(run: RunResult, last_evals: int) -> float:
@@ -139,8 +171,13 @@ def expected_runs(sweep_dir: Path, runs: list) -> list:
         with open(sweep_json) as f:
             names = json.load(f)["runs"]
         return names + [run.name for run in runs if run.name not in names]
-    keys = [sorted({getattr(run, k) for run in runs}) for k in ("env", "algo", "n_quantiles", "seed")]
-    return [f"{e}__{a}__N{n}__s{s}" for e in keys[0] for a in keys[1] for n in keys[2] for s in keys[3]]
+    envs, algos, seeds = (sorted({getattr(run, k) for run in runs}) for k in ("env", "algo", "seed"))
+    ns = sorted({run.n_quantiles for run in runs if run.n_quantiles is not None})
+    # an algorithm whose runs have no N (an expected-value agent) is asked for once per env and seed
+    ns_of = {a: ns if any(r.n_quantiles is not None for r in runs if r.algo == a) else [None] for a in algos}
+    # (an env read from config.json and the same one read from a folder's name, ':' as '_': one name)
+    return list(dict.fromkeys(f"{e.replace(':', '_').replace('/', '_')}__{a}{n_part(n)}__s{s}"
+                              for e in envs for a in algos for n in ns_of[a] for s in seeds))
 
 
 def missing_report(sweep_dir: Path, runs: list) -> list:

@@ -14,7 +14,7 @@ import numpy as np
 if str(Path(__file__).resolve().parent) not in sys.path:  # its sibling plot_runs, however it is loaded
     sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from plot_runs import BASES, STRATEGIES, algo_order, final_score  # noqa: E402
+from plot_runs import BASES, STRATEGIES, algo_order, final_score, n_order  # noqa: E402
 
 ALL_ENVS = "all_envs"  # the file prefix and table label of the aggregate across environments
 
@@ -72,7 +72,7 @@ def score_matrices(groups: dict, last_evals: int) -> dict:
     result = {env: per_env[env] for env in envs}
     if len({rs[0].env for rs in groups.values()}) >= 2:
         across = {}
-        for key in sorted({k for env in envs for k in per_env[env]}, key=lambda k: (algo_order(k[0]), k[1])):
+        for key in sorted({k for env in envs for k in per_env[env]}, key=lambda k: (algo_order(k[0]), n_order(k[1]))):
             if not all(key in per_env[env] for env in envs):
                 continue
             seeds = set.intersection(*({r.seed for r in groups[env, key[0], key[1]]} for env in envs))
@@ -143,7 +143,7 @@ def strategy_pairs(scores: dict):
     """(base, N, 'x,y', (scores_x, scores_y)) for the fraction strategies pairwise where both exist."""
     order = list(STRATEGIES)
     for base in BASES:
-        for n in sorted({n for _, n in scores}):
+        for n in sorted({n for _, n in scores if n is not None}):
             for i, x in enumerate(order):
                 for y in order[i + 1:]:
                     kx, ky = (f"{base}_{x}", n), (f"{base}_{y}", n)
@@ -151,9 +151,21 @@ def strategy_pairs(scores: dict):
                         yield base, n, f"{base}_{x},{base}_{y}", (scores[kx], scores[ky])
 
 
+def baseline_pairs(scores: dict):
+    """(base, N, '<base>_<s>,<base>', (scores_x, scores_y)) for each distributional agent at each N
+    against its expected-value sibling (base, None), where both exist: P(distributional > expected value)."""
+    for base in BASES:
+        if (base, None) not in scores:
+            continue
+        for n in sorted({n for _, n in scores if n is not None}):
+            for s in STRATEGIES:
+                if (f"{base}_{s}", n) in scores:
+                    yield base, n, f"{base}_{s},{base}", (scores[f"{base}_{s}", n], scores[base, None])
+
+
 def improvements_per_n(pairs: list, reps: int) -> dict:
-    """improvement_estimates of strategy_pairs' pairs, N by N: {(N, 'x,y'): (point, low, high)} (one
-    pair's name recurs at every N)."""
+    """improvement_estimates of strategy_pairs' and baseline_pairs' pairs, N by N: {(N, 'x,y'):
+    (point, low, high)} (one pair's name recurs at every N)."""
     estimates = {}
     for n in sorted({n for _, n, _, _ in pairs}):
         at_n = improvement_estimates({name: xy for _, m, name, xy in pairs if m == n}, reps)

@@ -14,7 +14,8 @@ import numpy as np
 if str(Path(__file__).resolve().parent) not in sys.path:  # its siblings, however it is loaded
     sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from plot_runs import BASES, algo_order, calibrated, calibration_score, final_score, split_algo  # noqa: E402
+from plot_runs import (BASES, EXPECTED_VALUE, NO_N, algo_order, calibrated, calibration_score, final_score,  # noqa: E402
+                       n_cell, n_order, split_algo)
 from plot_stats import ALL_ENVS, mean_std, spearman  # noqa: E402
 
 
@@ -31,7 +32,7 @@ def summary_rows(groups: dict) -> list:
         best = [run.returns.max() for run in runs]
         wall = [run.summary["wall_time"] for run in runs]
         rows.append({
-            "env": env, "algo": algo, "n_quantiles": n, "seeds": len(runs),
+            "env": env, "algo": algo, "n_quantiles": n_cell(n), "seeds": len(runs),
             "final_return_mean": mean_std(final)[0], "final_return_std": mean_std(final)[1],
             "best_return_mean": mean_std(best)[0], "best_return_std": mean_std(best)[1],
             "wall_time_mean_s": mean_std(wall)[0], "wall_time_std_s": mean_std(wall)[1],
@@ -46,7 +47,7 @@ def run_rows(groups: dict, last_evals: int) -> list:
     for (env, algo, n), runs in groups.items():
         for run in runs:
             best = int(np.argmax(run.returns))
-            rows.append({"env": env, "algo": algo, "n_quantiles": n, "seed": run.seed,
+            rows.append({"env": env, "algo": algo, "n_quantiles": n_cell(n), "seed": run.seed,
                          "first_return": float(run.returns[0]), "final_return": float(run.returns[-1]),
                          "score": final_score(run, last_evals), "best_return": float(run.returns[best]),
                          "best_step": int(run.steps[best]), "wall_time_s": float(run.summary["wall_time"])})
@@ -60,9 +61,9 @@ def compute_time_rows(groups: dict) -> list:
     rows = []
     for (env, algo, n), values in per_1000.items():
         base, _ = split_algo(algo)
-        qr = per_1000.get((env, f"{base}_qr", n)) if base else None
+        qr = per_1000.get((env, f"{base}_qr", n)) if base and n is not None else None
         mean, std = mean_std(values)
-        rows.append({"env": env, "algo": algo, "n_quantiles": n, "runs": len(values),
+        rows.append({"env": env, "algo": algo, "n_quantiles": n_cell(n), "runs": len(values),
                      "s_per_1000_steps_mean": mean, "s_per_1000_steps_std": std,
                      "ratio_to_qr": mean / np.mean(qr) if qr else float("nan")})
     return rows
@@ -79,7 +80,7 @@ def calibration_rows(groups: dict, last_evals: int) -> tuple:
         w1 = [calibration_score(r, last_evals) for r in runs]
         bias = [float(np.mean(r.calibration_bias[-last_evals:])) for r in runs]
         per_env[env] += list(zip(returns, w1))
-        rows.append({"env": env, "algo": algo, "n_quantiles": n, "seeds": len(runs),
+        rows.append({"env": env, "algo": algo, "n_quantiles": n_cell(n), "seeds": len(runs),
                      "return_mean": mean_std(returns)[0], "return_std": mean_std(returns)[1],
                      "w1_mean": mean_std(w1)[0], "w1_std": mean_std(w1)[1],
                      "mean_error_mean": mean_std(bias)[0], "mean_error_std": mean_std(bias)[1]})
@@ -89,14 +90,15 @@ def calibration_rows(groups: dict, last_evals: int) -> tuple:
 
 def iqm_rows(env: str, scores: dict, iqm: dict) -> list:
     """One row per (algo, N) of one environment's score matrix: its IQM and interval (iqm_estimates)."""
-    return [{"env": env, "algo": key[0], "n_quantiles": key[1], "seeds": scores[key].shape[0],
+    return [{"env": env, "algo": key[0], "n_quantiles": n_cell(key[1]), "seeds": scores[key].shape[0],
              "tasks": scores[key].shape[1], "iqm": point, "ci_low": low, "ci_high": high}
             for key, (point, low, high) in iqm.items()]
 
 
 def poi_rows(env: str, pairs: list, estimates: dict) -> list:
-    """One row per pair of fraction strategies (strategy_pairs) of one environment: P(X > Y) and its
-    interval (improvements_per_n's estimates)."""
+    """One row per pair of fraction strategies (strategy_pairs) and per distributional agent against
+    its expected-value sibling (baseline_pairs) of one environment: P(X > Y) and its interval
+    (improvements_per_n's estimates); N is X's (the expected-value Y has none)."""
     rows = []
     for base, n, name, (x, y) in pairs:
         point, low, high = estimates[n, name]
@@ -160,10 +162,10 @@ def compute_time_markdown(rows: list) -> str:
     lines = ["# Compute time: seconds per 1000 environment steps", "",
              "A run's wall time (training and its evaluations) / steps * 1000, mean ± std over runs; "
              "in brackets the ratio to the QR variant of the same base algorithm at the same N "
-             "(the paper's section 5.1).", ""]
+             f"(the paper's section 5.1). An expected-value agent has no N: its column is N = {NO_N}.", ""]
     for env in sorted({row["env"] for row in rows}):
         env_rows = [r for r in rows if r["env"] == env]
-        ns = sorted({r["n_quantiles"] for r in env_rows})
+        ns = sorted({r["n_quantiles"] for r in env_rows}, key=lambda n: n_order(None if n == NO_N else n))
         cells = {(r["algo"], r["n_quantiles"]): r for r in env_rows}
         lines += [f"## {env}", "", "| algorithm | " + " | ".join(f"N = {n}" for n in ns) + " |",
                   "|---|" + "---:|" * len(ns)]
@@ -226,15 +228,18 @@ def iqm_markdown(rows: list, last_evals: int, reps: int, normalisers: dict) -> s
 
 
 def poi_markdown(rows: list, last_evals: int, reps: int) -> str:
-    lines = ["# Probability of improvement (rliable) between the fraction strategies", "",
-             f"P(X > Y): the probability that a run of X scores above a run of Y (Mann-Whitney U / "
+    lines = ["# Probability of improvement (rliable) between the fraction strategies, and over the expected-value agent",
+             "", f"P(X > Y): the probability that a run of X scores above a run of Y (Mann-Whitney U / "
              f"(m n); ties count half), score the mean of the last {last_evals} evaluations; across "
              f"environments the mean of the per-environment probabilities. In brackets the stratified "
-             f"bootstrap 95% interval ({reps} resamples). 0.5: no evidence either way.", ""]
+             f"bootstrap 95% interval ({reps} resamples). 0.5: no evidence either way. Where Y is td3 or sac, "
+             "the expected-value agent of X's base algorithm (it has no N; N is X's), P(X > Y) says whether "
+             "the distributional critic helps.", ""]
     lines += ["| environment | base | N | X | Y | seeds X / Y | P(X > Y) [95% CI] |",
               "|---|---|---:|---|---|---:|---:|"]
     for r in rows:
-        lines.append(f"| {r['env']} | {BASES[r['base']]} | {r['n_quantiles']} | {r['x']} | {r['y']} "
+        y = f"{r['y']} ({EXPECTED_VALUE})" if r["y"] in BASES else r["y"]
+        lines.append(f"| {r['env']} | {BASES[r['base']]} | {r['n_quantiles']} | {r['x']} | {y} "
                      f"| {r['seeds_x']} / {r['seeds_y']} | {r['p_x_better']:.2f} [{r['ci_low']:.2f}, {r['ci_high']:.2f}] |")
     return "\n".join(lines) + "\n"
 

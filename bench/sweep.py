@@ -3,9 +3,11 @@ machine or as one SLURM job array.
 
     python bench/sweep.py [flags] [-- flags for the scripts]     (benchmark.sh calls this)
 
-A sweep is algorithms x environments x numbers of quantiles x seeds. Each run writes its own folder
-OUTPUT_DIR/<env>__<algo>__N<n>__s<seed>/ (the algorithm's script writes config.json, eval.csv, ...,
-and summary.json when it has finished). The rules, the same locally and on SLURM:
+A sweep is algorithms x environments x numbers of quantiles x seeds; an expected-value baseline
+(td3, sac: no quantiles) runs once per environment and seed, without --n-quantiles. Each run writes
+its own folder OUTPUT_DIR/<env>__<algo>__N<n>__s<seed>/, a baseline's OUTPUT_DIR/<env>__<algo>__s<seed>/
+(utils.naming.run_name's spelling, without its time stamp; the algorithm's script writes config.json,
+eval.csv, ..., and summary.json when it has finished). The rules, the same locally and on SLURM:
 - a folder with summary.json is a finished run: it is never run again;
 - every other run is started with --resume: it continues from its checkpoint.pt if it has one, and
   starts fresh if not. So after Ctrl-C, a reboot, or a preempted SLURM task, running the same
@@ -36,9 +38,17 @@ from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
-# The paper's sweep (section 4): 6 algorithms x 3 environments x 3 resolutions x 10 seeds, 1e6 steps,
-# 5 deterministic evaluation episodes every 1000 steps.
-ALGOS = ["td3_qr", "td3_iqn", "td3_fqf", "sac_qr", "sac_iqn", "sac_fqf"]
+# The paper's sweep (section 4): 8 algorithms x 3 environments x 10 seeds, 1e6 steps, 5 deterministic
+# evaluation episodes every 1000 steps; the six distributional ones at 3 resolutions each, the two
+# expected-value baselines ("the standard, non-distributional versions") once: 6 x 3 x 3 x 10 + 2 x 3 x 10
+# = 600 runs.
+ALGOS = ["td3", "td3_qr", "td3_iqn", "td3_fqf", "sac", "sac_qr", "sac_iqn", "sac_fqf"]
+# The scripts without quantiles: no N (their Args.REFUSED refuses --n-quantiles; tests check it), and
+# the distributional flags they refuse (Args.REFUSED), and --risk but neutral: given after --, every
+# run of theirs would fail, so the sweep refuses them at once
+EXPECTED_VALUE = {"td3", "sac"}
+QUANTILE_FLAGS = {"--n-quantiles", "--kappa", "--n-target-quantiles", "--n-policy-quantiles", "--fraction-sampling",
+                  "--tau-sampling", "--tau-sampling-target", "--target-atom-weights"}
 ENVS = ["AntBulletEnv-v0", "HopperBulletEnv-v0", "HumanoidBulletEnv-v0"]
 N_QUANTILES = [7, 51, 100]
 SEEDS = 10
@@ -57,14 +67,16 @@ class UserError(Exception):
 class Run:
     env: str
     algo: str
-    n_quantiles: int
+    n_quantiles: int | None  # None: an expected-value baseline
     seed: int
 
     @property
     def name(self) -> str:
-        """The run's folder name: says environment, algorithm, N and seed."""
+        """The run's folder name: says environment, algorithm, N (a baseline has none) and seed;
+        utils.naming.run_name's spelling without its time stamp (not imported: it needs gymnasium)."""
         env = self.env.replace(":", "_").replace("/", "_")
-        return f"{env}__{self.algo}__N{self.n_quantiles}__s{self.seed}"
+        n = "" if self.n_quantiles is None else f"__N{self.n_quantiles}"
+        return f"{env}__{self.algo}{n}__s{self.seed}"
 
 
 @dataclass
@@ -84,9 +96,10 @@ class Settings:
 
     def command(self, run: Run, threads: int) -> list:
         """The command line of one run."""
+        n = [] if run.n_quantiles is None else ["--n-quantiles", str(run.n_quantiles)]
         return [
             self.python, str(Path(self.algos_dir) / f"{run.algo}.py"),
-            "--env", run.env, "--n-quantiles", str(run.n_quantiles), "--seed", str(run.seed),
+            "--env", run.env, *n, "--seed", str(run.seed),
             "--total-timesteps", str(self.total_timesteps),
             "--eval-freq", str(self.eval_freq), "--eval-episodes", str(self.eval_episodes),
             "--output-dir", self.output_dir, "--run-name", run.name,
@@ -141,8 +154,27 @@ def parse_ints(text: str, flag: str) -> list:
 
 
 def run_matrix(algos, envs, n_quantiles, seeds) -> list:
-    """Every combination, environment-major (so a partial sweep covers whole environments first)."""
-    return [Run(env, algo, n, seed) for env in envs for algo in algos for n in n_quantiles for seed in seeds]
+    """Every combination, environment-major (so a partial sweep covers whole environments first); an
+    expected-value algorithm (EXPECTED_VALUE) once per environment and seed, with no N."""
+    return [Run(env, algo, n, seed) for env in envs for algo in algos
+            for n in ([None] if algo in EXPECTED_VALUE else n_quantiles) for seed in seeds]
+
+
+def refused_extra_args(algos: list, extra: list) -> list:
+    """The flags after -- that the expected-value scripts among `algos` refuse (QUANTILE_FLAGS, and
+    --risk unless neutral): [] when there is none, or no such script."""
+    if not set(algos) & EXPECTED_VALUE:
+        return []
+    refused = []
+    for i, arg in enumerate(extra):
+        flag, eq, value = arg.partition("=")
+        if flag == "--risk":
+            value = value if eq else (extra[i + 1] if i + 1 < len(extra) else "")
+            if value != "neutral":
+                refused.append(flag)
+        elif flag in QUANTILE_FLAGS:
+            refused.append(flag)
+    return refused
 
 
 def run_state(run_dir: Path) -> str:
@@ -462,15 +494,18 @@ def parse_args(argv):
         argv, extra = argv[:i], argv[i + 1:]
     p = argparse.ArgumentParser(
         prog="benchmark.sh", formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Seed sweeps of the algos/ scripts (defaults: the paper's sweep, 540 runs), on this "
+        description="Seed sweeps of the algos/ scripts (defaults: the paper's sweep, 600 runs), on this "
                     "machine or as a SLURM job array. Finished runs are skipped and unfinished ones resumed, "
                     "so the same command, run again, picks up what is missing.",
         epilog="other modes:  benchmark.sh --plot DIR [DIR ...] [--out FIGDIR]   figures and tables of sweeps\n"
                "              benchmark.sh --speed [args]                              steps/s of every script (bench/speed.py)\n"
                "flags after a lone -- go to every script, e.g.  benchmark.sh -- --hidden-dim 64")
-    p.add_argument("--algos", default=" ".join(ALGOS), help="algorithms, i.e. scripts algos/<name>.py (default: all six)")
+    p.add_argument("--algos", default=" ".join(ALGOS),
+                   help="algorithms, i.e. scripts algos/<name>.py (default: all eight, the six distributional "
+                        "ones and the expected-value td3 and sac)")
     p.add_argument("--envs", default=" ".join(ENVS), help="environments (default: the paper's three)")
-    p.add_argument("--n-quantiles", default=" ".join(map(str, N_QUANTILES)), help="numbers of quantiles (default: 7 51 100)")
+    p.add_argument("--n-quantiles", default=" ".join(map(str, N_QUANTILES)),
+                   help="numbers of quantiles (default: 7 51 100); td3 and sac have none: one run per env and seed")
     p.add_argument("--seeds", default=str(SEEDS), help="K: seeds 1..K; or a list of seeds and ranges, '11-20' (default: 10)")
     p.add_argument("--total-timesteps", type=int, default=TOTAL_TIMESTEPS, help="steps of each run (default: 1e6)")
     p.add_argument("--eval-freq", type=int, default=EVAL_FREQ, help="evaluate every this many steps (default: 1000)")
@@ -514,6 +549,13 @@ def main(argv=None) -> int:
             raise UserError(f"--{flag.replace('_', '-')} must be at least 1")
     if not algos or not envs:
         raise UserError("--algos and --envs must name at least one algorithm and environment")
+    refused = refused_extra_args(algos, extra)
+    if refused:
+        baselines = [a for a in algos if a in EXPECTED_VALUE]
+        one = len(baselines) == 1
+        raise UserError(f"{', '.join(refused)} after -- would go to {' and '.join(baselines)} too, which "
+                        f"refuse{'s' if one else ''} {'it' if len(refused) == 1 else 'them'} (no quantiles): sweep {'it' if one else 'them'} "
+                        f"into another --output-dir")
     missing = [algo for algo in algos if not (Path(args.algos_dir) / f"{algo}.py").exists()]
     if missing:
         message = f"no script {', '.join(str(Path(args.algos_dir) / f'{a}.py') for a in missing)}"

@@ -26,7 +26,9 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 BENCHMARK = REPO_ROOT / "benchmark.sh"
 START_SLURM = REPO_ROOT / "tests" / "slurm" / "start_slurm.sh"
 
-ALL_ALGOS = ["td3_qr", "td3_iqn", "td3_fqf", "sac_qr", "sac_iqn", "sac_fqf"]
+DISTRIBUTIONAL = ["td3_qr", "td3_iqn", "td3_fqf", "sac_qr", "sac_iqn", "sac_fqf"]
+BASELINES = ["td3", "sac"]  # the expected-value agents: no N
+ALL_ALGOS = DISTRIBUTIONAL + BASELINES
 PAPER_ENVS = ["AntBulletEnv-v0", "HopperBulletEnv-v0", "HumanoidBulletEnv-v0"]
 ENV = "HopperBulletEnv-v0"
 STEPS, EVAL_FREQ = 300, 100
@@ -57,7 +59,8 @@ def flag(cmd: list, name: str) -> str:
 
 
 def run_name(env, algo, n, seed) -> str:
-    return f"{env}__{algo}__N{n}__s{seed}"
+    """A sweep's run folder; n None (or a table's "-") for an expected-value agent: no N part."""
+    return f"{env}__{algo}__s{seed}" if n in (None, "-") else f"{env}__{algo}__N{n}__s{seed}"
 
 
 def read_eval(path: Path):
@@ -94,19 +97,25 @@ def assert_complete(run_dir: Path, steps=STEPS):
 
 
 def test_default_is_the_papers_sweep():
+    # the six distributional agents at N = 7, 51, 100 and the two expected-value ones once
     cmds = dry_run()
-    assert len(cmds) == 6 * 3 * 3 * 10
+    assert len(cmds) == 6 * 3 * 3 * 10 + 2 * 3 * 10
     names = [flag(c, "--run-name") for c in cmds]
     assert len(set(names)) == len(names)
     assert {Path(c[1]).stem for c in cmds} == set(ALL_ALGOS)
     assert {flag(c, "--env") for c in cmds} == set(PAPER_ENVS)
-    assert {flag(c, "--n-quantiles") for c in cmds} == {"7", "51", "100"}
+    assert {flag(c, "--n-quantiles") for c in cmds if Path(c[1]).stem in DISTRIBUTIONAL} == {"7", "51", "100"}
     assert {flag(c, "--seed") for c in cmds} == {str(s) for s in range(1, 11)}
     for c in cmds:
         assert (flag(c, "--total-timesteps"), flag(c, "--eval-freq"), flag(c, "--eval-episodes")) == ("1000000", "1000", "5")
         assert "--resume" in c and "--no-progress" in c
-        algo, n, seed = Path(c[1]).stem, flag(c, "--n-quantiles"), flag(c, "--seed")
+        algo, seed = Path(c[1]).stem, flag(c, "--seed")
+        n = None if algo in BASELINES else flag(c, "--n-quantiles")
+        assert ("--n-quantiles" in c) == (algo in DISTRIBUTIONAL)
         assert flag(c, "--run-name") == run_name(flag(c, "--env"), algo, n, seed)
+    for algo in BASELINES:  # once per environment and seed
+        runs = sorted((flag(c, "--env"), int(flag(c, "--seed"))) for c in cmds if Path(c[1]).stem == algo)
+        assert runs == sorted((env, seed) for env in PAPER_ENVS for seed in range(1, 11))
 
 
 def test_flags_narrow_the_sweep(tmp_path):
@@ -136,16 +145,16 @@ def test_dry_run_skips_finished_runs(tmp_path):
 
 
 def test_slurm_dry_run_prints_the_array(tmp_path):
-    proc = benchmark("--dry-run", "--slurm", "--algos", "td3_qr sac_qr", "--envs", ENV, "--n-quantiles", "7 51",
+    proc = benchmark("--dry-run", "--slurm", "--algos", "td3_qr sac_qr sac", "--envs", ENV, "--n-quantiles", "7 51",
                      "--seeds", "2", "--output-dir", tmp_path, "--partition", "gpu", "--time", "24:00:00",
                      "--cpus-per-task", "4", "--gpus", "1", "--account", "rl", "--array-parallel", "3")
     assert proc.returncode == 0, proc.stderr
     sbatch, *cmds = proc.stdout.splitlines()
     assert sbatch.startswith("# sbatch ")
-    for option in ["--array=0-7%3", "--partition=gpu", "--time=24:00:00", "--cpus-per-task=4", "--gpus=1",
+    for option in ["--array=0-9%3", "--partition=gpu", "--time=24:00:00", "--cpus-per-task=4", "--gpus=1",
                    "--account=rl", str(REPO_ROOT / "bench" / "slurm_job.sh"), "--slurm-task"]:
         assert option in sbatch.split(), option
-    assert len(cmds) == 8 and all(flag(c.split(), "--threads") == "4" for c in cmds)
+    assert len(cmds) == 10 and all(flag(c.split(), "--threads") == "4" for c in cmds)  # 2 x 2 x 2, sac once a seed
 
 
 def test_user_errors(tmp_path, assert_error_exit):
@@ -164,11 +173,132 @@ def test_user_errors(tmp_path, assert_error_exit):
 
 
 # ---------------------------------------------------------------------------------------------
-# A tiny real sweep, interrupted and run again: 2 algorithms x 1 env x 2 N x 2 seeds
+# The expected-value baselines in the sweep: no N
 # ---------------------------------------------------------------------------------------------
 
-SWEEP_ALGOS, SWEEP_NS, SWEEP_SEEDS = ["td3_qr", "sac_qr"], [7, 51], [1, 2]
-SWEEP_RUNS = [run_name(ENV, a, n, s) for a in SWEEP_ALGOS for n in SWEEP_NS for s in SWEEP_SEEDS]
+
+@pytest.fixture(scope="module")
+def sweep_module():
+    """bench/sweep.py, imported (its Run, Settings, EXPECTED_VALUE)."""
+    return load_bench("sweep")
+
+
+def test_baselines_run_once_per_env_and_seed(tmp_path):
+    envs, ns, seeds = [ENV, "Pendulum-v1"], ["7", "51", "100"], [1, 2, 3]
+    cmds = dry_run("--algos", "td3 sac_qr sac", "--envs", " ".join(envs), "--n-quantiles", " ".join(ns),
+                   "--seeds", "3", "--output-dir", tmp_path)
+    by_algo = {a: [c for c in cmds if Path(c[1]).stem == a] for a in ["td3", "sac_qr", "sac"]}
+    assert len(by_algo["sac_qr"]) == 2 * 3 * 3 and len(cmds) == 2 * 3 * 3 + 2 * 2 * 3
+    for algo in BASELINES:
+        assert sorted((flag(c, "--env"), int(flag(c, "--seed"))) for c in by_algo[algo]) == [
+            (e, s) for e in sorted(envs) for s in seeds]
+        for c in by_algo[algo]:
+            assert not any(arg.startswith("--n-quantiles") for arg in c), c  # the script would refuse it
+            assert flag(c, "--run-name") == f"{flag(c, '--env')}__{algo}__s{flag(c, '--seed')}"
+    # the order: environment-major, the baseline where --algos puts it
+    assert [Path(c[1]).stem for c in cmds[:3 + 9 + 3]] == ["td3"] * 3 + ["sac_qr"] * 9 + ["sac"] * 3
+    # a baseline alone: one run per env and seed whatever --n-quantiles says
+    assert len(dry_run("--algos", "sac", "--envs", ENV, "--n-quantiles", "7 51", "--seeds", "2")) == 2
+
+
+def test_sweep_names_its_folders_as_utils_naming_does(sweep_module, plot_runs):
+    from utils.naming import run_name as script_run_name
+
+    for algo, n in [("sac_qr", 7), ("sac", None), ("td3", None)]:
+        for env in [ENV, "tasks.risky:RiskyChoice-v0"]:
+            config = {"env": env, "seed": 3, **({} if n is None else {"n_quantiles": n})}  # a baseline's has none
+            script = script_run_name(config, algo, 1234)
+            assert script.endswith("__1234")
+            name = sweep_module.Run(env, algo, n, 3).name
+            assert name == script[:-len("__1234")]  # the script's default name, without the time stamp
+            assert plot_runs.RunResult(env, algo, n, 3, Path(".")).name == name  # --plot's, for missing.txt
+            match = plot_runs.RUN_NAME.match(name)  # a folder without config.json is read back from its name
+            assert (match["algo"], match["n"], match["seed"]) == (algo, None if n is None else str(n), "3")
+    assert sweep_module.Run(ENV, "sac", None, 1).name == f"{ENV}__sac__s1"
+
+
+def test_expected_value_scripts_are_those_that_refuse_quantiles(sweep_module):
+    from tests.conftest import load_algo
+
+    refusing = {name for name in ALL_ALGOS if "--n-quantiles" in getattr(load_algo(name).Args, "REFUSED", {})}
+    assert refusing == sweep_module.EXPECTED_VALUE == set(BASELINES)
+    for name in BASELINES:
+        assert set(load_algo(name).Args.REFUSED) == sweep_module.QUANTILE_FLAGS
+
+
+def test_quantile_flags_for_every_script_are_refused_with_a_baseline(tmp_path, assert_error_exit):
+    sweep = ["--dry-run", "--envs", ENV, "--seeds", "1", "--output-dir", tmp_path]
+    line = assert_error_exit(benchmark(*sweep, "--algos", "sac_qr sac", "--", "--kappa", "2"), code=2)
+    assert "--kappa" in line and "sac" in line
+    line = assert_error_exit(benchmark(*sweep, "--algos", "td3 sac", "--", "--risk=cvar", "--n-quantiles", "5"), code=2)
+    assert "--risk, --n-quantiles" in line and "td3 and sac" in line
+    # without a baseline they go to the distributional scripts as before; --risk neutral is harmless
+    assert [flag(c, "--kappa") for c in dry_run(*sweep[1:], "--algos", "sac_qr", "--n-quantiles", "7", "--", "--kappa", "2")] == ["2"]
+    assert len(dry_run(*sweep[1:], "--algos", "sac", "--", "--risk", "neutral")) == 1
+
+
+def test_baseline_runs_are_skipped_when_finished_and_recorded_in_sweep_json(tmp_path):
+    sweep = ["--algos", "sac_qr sac", "--envs", ENV, "--n-quantiles", "7", "--seeds", "2", "--output-dir", tmp_path]
+    names = [run_name(ENV, "sac_qr", 7, 1), run_name(ENV, "sac_qr", 7, 2), run_name(ENV, "sac", None, 1),
+             run_name(ENV, "sac", None, 2)]
+    (tmp_path / names[2]).mkdir()
+    (tmp_path / names[2] / "summary.json").write_text("{}")
+    (tmp_path / names[3]).mkdir()  # started: resumes
+    assert [flag(c, "--run-name") for c in dry_run(*sweep)] == names[:2] + names[3:]
+    for name in names:  # everything finished: a real sweep runs nothing, and records the runs
+        (tmp_path / name).mkdir(exist_ok=True)
+        (tmp_path / name / "summary.json").write_text("{}")
+    proc = benchmark(*sweep)
+    assert proc.returncode == 0 and "4 runs: 4 finished already, 0 to run" in proc.stdout, proc.stdout + proc.stderr
+    assert json.loads((tmp_path / "sweep.json").read_text())["runs"] == names
+
+
+def recording_interpreter(path: Path, record: Path) -> Path:
+    """An interpreter for --python that records its arguments and finishes the run at once (its
+    run folder, --output-dir/--run-name, gets a summary.json)."""
+    path.write_text("#!/bin/bash\n"
+                    f'echo "$*" >> "{record}"\n'
+                    'args=("$@"); for ((i = 0; i < $#; i++)); do\n'
+                    '  [[ ${args[i]} == --output-dir ]] && out=${args[i+1]}; [[ ${args[i]} == --run-name ]] && name=${args[i+1]}\n'
+                    'done\nmkdir -p "$out/$name" && echo "{}" > "$out/$name/summary.json"\n')
+    path.chmod(0o755)
+    return path
+
+
+def test_slurm_manifest_of_a_baseline_runs_it_without_n(tmp_path):
+    # --slurm writes the manifest (a stand-in sbatch on PATH answers with a job id), and an array
+    # task (bench/sweep.py --slurm-task, as bench/slurm_job.sh calls it) runs the baseline from it
+    bin_dir, out, record = tmp_path / "bin", tmp_path / "sweep", tmp_path / "record.txt"
+    bin_dir.mkdir()
+    (bin_dir / "sbatch").write_text("#!/bin/bash\necho 4242\n")
+    (bin_dir / "sbatch").chmod(0o755)
+    python = recording_interpreter(bin_dir / "python", record)
+    env = {"PATH": f"{bin_dir}:{os.environ['PATH']}"}
+    proc = benchmark("--slurm", "--algos", "sac_qr sac", "--envs", ENV, "--n-quantiles", "7", "--seeds", "1",
+                     "--output-dir", out, "--python", python, env=env)
+    assert proc.returncode == 0 and "submitted job array 4242: 2 tasks" in proc.stdout, proc.stdout + proc.stderr
+    manifest, = (out / "slurm").glob("array-*.json")
+    runs = json.loads(manifest.read_text())["runs"]
+    assert runs == [{"env": ENV, "algo": "sac_qr", "n_quantiles": 7, "seed": 1},
+                    {"env": ENV, "algo": "sac", "n_quantiles": None, "seed": 1}]
+    task = subprocess.run([sys.executable, str(REPO_ROOT / "bench" / "sweep.py"), "--slurm-task", str(manifest)],
+                          capture_output=True, text=True, timeout=60,
+                          env={**os.environ, "SLURM_ARRAY_TASK_ID": "1", "SLURM_CPUS_PER_TASK": "2"})
+    name = run_name(ENV, "sac", None, 1)
+    assert task.returncode == 0 and f"task 1: {name}" in task.stdout and f"{name}: finished" in task.stdout, task.stdout + task.stderr
+    args = record.read_text().split()
+    assert Path(args[0]).name == "sac.py" and "--n-quantiles" not in args and flag(args, "--run-name") == name
+    assert flag(args, "--threads") == "2"
+
+
+# ---------------------------------------------------------------------------------------------
+# A tiny real sweep, interrupted and run again: 2 algorithms x 1 env x 2 N x 2 seeds, and the
+# expected-value sac once per seed
+# ---------------------------------------------------------------------------------------------
+
+SWEEP_ALGOS, SWEEP_NS, SWEEP_SEEDS = ["td3_qr", "sac_qr", "sac"], [7, 51], [1, 2]
+SWEEP_GROUPS = [(a, n) for a in SWEEP_ALGOS for n in ([None] if a in BASELINES else SWEEP_NS)]  # (algo, N)
+SWEEP_RUNS = [run_name(ENV, a, n, s) for a, n in SWEEP_GROUPS for s in SWEEP_SEEDS]
 
 
 def sweep_args(output_dir):
@@ -277,7 +407,7 @@ def test_plot_writes_figures_and_tables_that_match_the_runs(tiny_sweep, tmp_path
     assert proc.returncode == 0, proc.stdout + proc.stderr
     figures = {
         *(f"{ENV}__{base}__N{n}__fractions.png" for base in ["td3", "sac"] for n in SWEEP_NS),
-        *(f"{ENV}__{algo}__resolutions.png" for algo in SWEEP_ALGOS),
+        *(f"{ENV}__{algo}__resolutions.png" for algo in SWEEP_ALGOS if algo not in BASELINES),  # sac has no N
         *(f"{ENV}__N{n}__td3_vs_sac.png" for n in SWEEP_NS),
     }
     assert {p.name for p in out.glob("*.png")} == figures
@@ -290,19 +420,30 @@ def test_plot_writes_figures_and_tables_that_match_the_runs(tiny_sweep, tmp_path
     # of their last 5 evaluations, here all 3), and the bootstrap interval lies within the scores
     rliable = out / "rliable"
     assert {p.name for p in rliable.glob("*.png")} == {
-        f"{ENV}__iqm.png", *(f"{ENV}__N{n}__performance_profile.png" for n in SWEEP_NS)}
+        f"{ENV}__iqm.png", *(f"{ENV}__N{n}__performance_profile.png" for n in SWEEP_NS),
+        *(f"{ENV}__sac__N{n}__probability_of_improvement.png" for n in SWEEP_NS)}  # sac_qr over sac
     iqm_rows = read_csv_rows(rliable / "iqm.csv")
-    assert len(iqm_rows) == len(SWEEP_ALGOS) * len(SWEEP_NS)
+    assert [(r["algo"], r["n_quantiles"]) for r in iqm_rows] == [  # td3 before sac, the baseline first
+        ("td3_qr", "7"), ("td3_qr", "51"), ("sac", "-"), ("sac_qr", "7"), ("sac_qr", "51")]
     for row in iqm_rows:
         scores = [np.mean(read_eval(tiny_sweep["dir"] / run_name(ENV, row["algo"], row["n_quantiles"], s) / "eval.csv")[1][-5:])
                   for s in SWEEP_SEEDS]
         assert float(row["iqm"]) == pytest.approx(np.mean(scores), rel=1e-4, abs=1e-4)
         assert min(scores) - 1e-3 <= float(row["ci_low"]) <= float(row["iqm"]) <= float(row["ci_high"]) <= max(scores) + 1e-3
-    assert not (rliable / "probability_of_improvement.csv").exists()  # only QR ran: no strategies to compare
+    # only QR ran: no strategies to compare; sac_qr against the expected-value sac at each N
+    poi = read_csv_rows(rliable / "probability_of_improvement.csv")
+    assert [(r["base"], r["n_quantiles"], r["x"], r["y"]) for r in poi] == [("sac", str(n), "sac_qr", "sac") for n in SWEEP_NS]
+    sac = [np.mean(read_eval(tiny_sweep["dir"] / run_name(ENV, "sac", None, s) / "eval.csv")[1][-5:]) for s in SWEEP_SEEDS]
+    for row in poi:
+        qr = [np.mean(read_eval(tiny_sweep["dir"] / run_name(ENV, "sac_qr", row["n_quantiles"], s) / "eval.csv")[1][-5:])
+              for s in SWEEP_SEEDS]
+        expected = np.mean([(x > y) + 0.5 * (x == y) for x in qr for y in sac])  # Mann-Whitney U / (m n)
+        assert float(row["p_x_better"]) == pytest.approx(expected) and int(row["seeds_y"]) == len(SWEEP_SEEDS)
+    assert "| sac_qr | sac (expected value) |" in (rliable / "probability_of_improvement.md").read_text()
 
     # the summary table, from the runs' own files: final and best return, wall time, over seeds
     rows = read_csv_rows(out / "summary.csv")
-    assert len(rows) == len(SWEEP_ALGOS) * len(SWEEP_NS)
+    assert [(r["algo"], r["n_quantiles"]) for r in rows] == [(r["algo"], r["n_quantiles"]) for r in iqm_rows]
     markdown = (out / "summary.md").read_text()
     for row in rows:
         run_dirs = [tiny_sweep["dir"] / run_name(ENV, row["algo"], row["n_quantiles"], s) for s in SWEEP_SEEDS]
@@ -319,7 +460,7 @@ def test_plot_writes_figures_and_tables_that_match_the_runs(tiny_sweep, tmp_path
 
     # the per-run table: each seed's own first, final, score (mean of the last 5), best and its step
     rows = read_csv_rows(out / "runs.csv")
-    assert len(rows) == len(SWEEP_ALGOS) * len(SWEEP_NS) * len(SWEEP_SEEDS)
+    assert len(rows) == len(SWEEP_RUNS)
     for row in rows:
         run_dir = tiny_sweep["dir"] / run_name(ENV, row["algo"], row["n_quantiles"], int(row["seed"]))
         steps, returns = read_eval(run_dir / "eval.csv")
@@ -329,17 +470,22 @@ def test_plot_writes_figures_and_tables_that_match_the_runs(tiny_sweep, tmp_path
         for key, value in expected.items():
             assert float(row[key]) == pytest.approx(value, rel=1e-4, abs=1e-4), key
     assert f"| {rows[0]['algo']} | {rows[0]['n_quantiles']} | {rows[0]['seed']} |" in (out / "runs.md").read_text()
+    assert "| sac | - | 1 |" in (out / "runs.md").read_text() and "| sac | - | 2 |" in (out / "summary.md").read_text()
 
     # the compute-time table: seconds per 1000 steps, and the ratio to QR (1 for the QR scripts)
     rows = read_csv_rows(out / "compute_time.csv")
-    assert len(rows) == len(SWEEP_ALGOS) * len(SWEEP_NS)
+    assert len(rows) == len(SWEEP_GROUPS)
     for row in rows:
         run_dirs = [tiny_sweep["dir"] / run_name(ENV, row["algo"], row["n_quantiles"], s) for s in SWEEP_SEEDS]
         summaries = [json.loads((d / "summary.json").read_text()) for d in run_dirs]
         per_1000 = [s["wall_time"] / s["steps"] * 1000 for s in summaries]
         assert float(row["s_per_1000_steps_mean"]) == pytest.approx(np.mean(per_1000), rel=1e-4)
-        assert float(row["ratio_to_qr"]) == pytest.approx(1.0)
+        if row["algo"] in BASELINES:  # no N: no QR at its N to compare with
+            assert row["n_quantiles"] == "-" and row["ratio_to_qr"] == "nan"
+        else:
+            assert float(row["ratio_to_qr"]) == pytest.approx(1.0)
     assert "| td3_qr |" in (out / "compute_time.md").read_text()
+    assert "| algorithm | N = - | N = 7 | N = 51 |" in (out / "compute_time.md").read_text()
 
 
 def test_plot_of_an_incomplete_sweep_says_what_is_missing(tiny_sweep, tmp_path):
@@ -684,3 +830,107 @@ def test_settings_of_one_environment_share_its_normaliser(plot_runs, plot_stats,
     groups = {(run.task, run.algo, run.n_quantiles): [run] for run in plot_runs.load_runs(tmp_path)}
     scores, _ = plot_stats.score_matrices(groups, last_evals=1)
     assert scores[plot_stats.ALL_ENVS]["sac_iqn", 7] == pytest.approx(np.array([[0.5, 1.0, 100 / 900]]))
+
+
+# ---------------------------------------------------------------------------------------------
+# --plot with the expected-value baselines (no N) on made-up runs
+# ---------------------------------------------------------------------------------------------
+
+
+def write_baseline_sweep(root: Path, envs=("Pendulum-v1",), ns=(7, 51)):
+    """Made-up finished runs, 3 seeds each: sac (expected value) scores about -300, sac_qr -100
+    (better), sac_iqn -500 (worse), sac_fqf -300 + 10 (a hair above it); and td3 alone. config.json as
+    the scripts write it: a baseline's has no n_quantiles."""
+    for env in envs:
+        for seed in (1, 2, 3):
+            for algo, level in [("sac", -300.0), ("td3", -400.0)]:
+                write_fake_run(root / run_name(env, algo, None, seed), {"env": env, "algo": algo, "seed": seed},
+                               [-1000.0, level + seed])
+            for n in ns:
+                for algo, level in [("sac_qr", -100.0), ("sac_iqn", -500.0), ("sac_fqf", -290.0)]:
+                    write_fake_run(root / run_name(env, algo, n, seed),
+                                   {"env": env, "algo": algo, "n_quantiles": n, "seed": seed}, [-1000.0, level + seed])
+
+
+def test_plot_draws_the_baseline_in_every_n_figure_of_its_base(plot_module, plot_figures, monkeypatch, tmp_path):
+    write_baseline_sweep(tmp_path)
+    legends, save = {}, plot_figures.save
+
+    def recording_save(fig, path, written):  # the legend texts of each figure's axes
+        legends[path.name] = [t.get_text() for ax in fig.axes if ax.get_legend() for t in ax.get_legend().get_texts()]
+        save(fig, path, written)
+
+    monkeypatch.setattr(plot_figures, "save", recording_save)
+    assert plot_module.main([str(tmp_path), "--bootstrap-reps", "50"]) == 0
+    for n in (7, 51):  # the expected-value sac beside the three strategies, in each N's figure
+        assert legends[f"Pendulum-v1__sac__N{n}__fractions.png"] == [
+            "sac (expected value) (3 seeds)", "fixed (QR) (3 seeds)", "sampled (IQN) (3 seeds)", "learned (FQF) (3 seeds)"]
+        # TD3 against SAC: a panel of the expected-value agents, then the strategies (no td3_*: notes)
+        assert legends[f"Pendulum-v1__N{n}__td3_vs_sac.png"][:2] == ["td3 (expected value) (3 seeds)",
+                                                                      "sac (expected value) (3 seeds)"]
+        assert "sac (expected value) (3 seeds)" in legends[f"Pendulum-v1__N{n}__performance_profile.png"]
+    # td3 has no distributional sibling here: no fractions figure of its own; no resolutions of a baseline
+    assert not [name for name in legends if "td3__N" in name or "__td3__resolutions" in name or "__sac__resolutions" in name]
+
+    # P(X > Y) of each distributional agent over sac, per N: qr always above, iqn never, fqf always
+    rliable = tmp_path / "plots" / "rliable"
+    rows = read_csv_rows(rliable / "probability_of_improvement.csv")
+    over_sac = {(r["x"], int(r["n_quantiles"])): float(r["p_x_better"]) for r in rows if r["y"] == "sac"}
+    assert over_sac == {(x, n): p for n in (7, 51) for x, p in [("sac_qr", 1.0), ("sac_iqn", 0.0), ("sac_fqf", 1.0)]}
+    assert all(r["base"] == "sac" for r in rows) and len(rows) == 2 * (3 + 3)  # and the strategies pairwise
+    assert "| Pendulum-v1 | SAC | 7 | sac_iqn | sac (expected value) | 3 / 3 | 0.00 [0.00, 0.00] |" in (
+        rliable / "probability_of_improvement.md").read_text()
+    assert {f"Pendulum-v1__sac__N{n}__probability_of_improvement.png" for n in (7, 51)} <= {p.name for p in rliable.glob("*.png")}
+
+    # the tables: the baselines with N "-", before their base's strategies
+    plots = tmp_path / "plots"
+    summary = [(r["algo"], r["n_quantiles"]) for r in read_csv_rows(plots / "summary.csv")]
+    assert summary == [("td3", "-"), ("sac", "-"), ("sac_qr", "7"), ("sac_qr", "51"), ("sac_iqn", "7"),
+                       ("sac_iqn", "51"), ("sac_fqf", "7"), ("sac_fqf", "51")]
+    assert "| sac | - | 3 | -298.0 ± 0.8 |" in (plots / "summary.md").read_text()
+    runs = [r for r in read_csv_rows(plots / "runs.csv") if r["algo"] == "sac"]
+    assert [(r["n_quantiles"], r["seed"]) for r in runs] == [("-", "1"), ("-", "2"), ("-", "3")]
+    assert "| sac | - | 2 | -1000.0 | -298.0 |" in (plots / "runs.md").read_text()
+    assert [(r["algo"], r["n_quantiles"]) for r in read_csv_rows(rliable / "iqm.csv")] == summary
+    assert "| td3 | 50.00 ± 0.00 | – | – |" in (plots / "compute_time.md").read_text()
+    assert not (plots / "missing.txt").exists()
+
+
+def test_plot_of_baselines_alone(plot_module, tmp_path):
+    # a sweep of td3 and sac only, two environments: no N anywhere, nothing that groups by N breaks
+    for env in ("Pendulum-v1", "Other-v0"):
+        for seed in (1, 2):
+            for algo, level in [("td3", -200.0), ("sac", -100.0)]:
+                write_fake_run(tmp_path / run_name(env, algo, None, seed), {"env": env, "algo": algo, "seed": seed},
+                               [-1000.0, level * seed])
+                rows = ["step,w1,mean_error,predicted_q,return_mean,return_std,episodes", "100,50,0,0,0,0,10", "200,20,0,0,0,0,10"]
+                (tmp_path / run_name(env, algo, None, seed) / "calibration.csv").write_text("\n".join(rows) + "\n")
+    assert plot_module.main([str(tmp_path), "--bootstrap-reps", "50"]) == 0
+    plots = tmp_path / "plots"
+    assert {p.name for p in plots.glob("*.png")} == {
+        f"{env}__{name}.png" for env in ("Pendulum-v1", "Other-v0")
+        for name in ("td3_vs_sac", "calibration_w1", "return_vs_calibration")}
+    assert {p.name for p in (plots / "rliable").glob("*.png")} == {
+        f"{env}__{name}.png" for env in ("Pendulum-v1", "Other-v0", "all_envs") for name in ("iqm", "performance_profile")}
+    assert not (plots / "rliable" / "probability_of_improvement.csv").exists()  # nothing distributional to compare
+    iqm = read_csv_rows(plots / "rliable" / "iqm.csv")
+    assert [(r["env"], r["algo"], r["n_quantiles"], r["tasks"]) for r in iqm if r["env"] == "all_envs"] == [
+        ("all_envs", "td3", "-", "2"), ("all_envs", "sac", "-", "2")]
+    assert {r["n_quantiles"] for r in read_csv_rows(plots / "calibration.csv")} == {"-"}
+
+
+def test_missing_runs_count_a_baseline_once_per_env_and_seed(plot_module, plot_runs, tmp_path):
+    # without sweep.json the runs asked for are every combination of what is there, a baseline's
+    # without N; a folder without config.json is read from its name
+    env = "tasks.risky:RiskyChoice-v0"
+    folder = env.replace(":", "_")
+    for algo, n, seed in [("sac_qr", 7, 1), ("sac_qr", 51, 1), ("sac_qr", 7, 2), ("sac_qr", 51, 2), ("sac", None, 1)]:
+        config = {"env": env, "algo": algo, "seed": seed, **({} if n is None else {"n_quantiles": n})}
+        write_fake_run(tmp_path / run_name(folder, algo, n, seed), config, [0.0, 1.0])
+    (tmp_path / run_name(folder, "sac", None, 3)).mkdir()  # started, nothing written yet: its name says what it is
+    runs = plot_runs.load_runs(tmp_path)
+    assert sorted((r.algo, r.n_quantiles, r.seed) for r in runs if r.algo == "sac") == [("sac", None, 1), ("sac", None, 3)]
+    assert plot_module.main([str(tmp_path), "--bootstrap-reps", "50"]) == 0
+    assert (tmp_path / "plots" / "missing.txt").read_text().splitlines() == [
+        f"{run_name(folder, 'sac', None, 2)}: not started", f"{run_name(folder, 'sac', None, 3)}: unfinished",
+        f"{run_name(folder, 'sac_qr', 7, 3)}: not started", f"{run_name(folder, 'sac_qr', 51, 3)}: not started"]
