@@ -2,7 +2,8 @@
 # Seed sweeps of the algos/ scripts, on this machine or a SLURM cluster, and the paper's figures.
 #
 #   ./benchmark.sh                       the paper's sweep: 6 algorithms x 3 environments x N in {7, 51, 100}
-#                                        x 10 seeds, 1e6 steps, 5 evaluation episodes every 1000 steps
+#                                        x 10 seeds, and the 2 expected-value baselines once per env and
+#                                        seed (600 runs), 1e6 steps, 5 evaluation episodes every 1000 steps
 #   ./benchmark.sh --algos "sac_qr sac_fqf" --envs HopperBulletEnv-v0 --n-quantiles "7 51" --seeds 3
 #   ./benchmark.sh --jobs 4 -- --hidden-dim 64      4 runs at a time; flags after -- go to every script
 #   ./benchmark.sh --dry-run ...         print one command per run, run nothing
