@@ -1,4 +1,4 @@
-"""gymnasium's MuJoCo tasks (Hopper-v5, Humanoid-v5), run by every script: a 150-step in-process run
+"""gymnasium's MuJoCo tasks (Hopper-v5, Humanoid-v5), run by every script (the expected-value baselines too): a 150-step in-process run
 each (random steps, updates, an evaluation, model.pt), and the action map on Humanoid's box.
 
 Humanoid-v5's actions lie in [-0.4, 0.4]^17, not [-1, 1]: a script that sent its normalised actions
@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.conftest import ALGOS, load_algo, tiny_for, train_in_process
+from tests.conftest import ALGOS, TINY, load_algo, tiny_for, train_in_process
 from utils.envs import make_env, to_env_action
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("mujoco") is None, reason="mujoco is not installed")
@@ -22,10 +22,11 @@ TASKS = {"Hopper-v5": (11, 3), "Humanoid-v5": (348, 17)}  # (observation size, a
 
 
 @pytest.mark.parametrize("env_id", list(TASKS))
-@pytest.mark.parametrize("name", ALGOS)
+@pytest.mark.parametrize("name", [*ALGOS, "td3", "sac"])
 def test_every_script_runs_a_mujoco_task(name, env_id, tmp_path):
     algo = load_algo(name)
-    train_in_process(algo, dict(tiny_for(name), env=env_id, total_timesteps=150, learning_starts=60,
+    tiny = tiny_for(name) if name in ALGOS else {k: v for k, v in TINY.items() if k != "n_quantiles"}
+    train_in_process(algo, dict(tiny, env=env_id, total_timesteps=150, learning_starts=60,
                                 eval_freq=150, output_dir=str(tmp_path), run_name="run"))
     with open(tmp_path / "run" / "eval.csv", newline="") as f:
         rows = list(csv.reader(f))[1:]
