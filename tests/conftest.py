@@ -170,6 +170,12 @@ def assert_error_exit():
     return check
 
 
+def read_rows(path) -> list:
+    """The rows of a CSV log (eval.csv, calibration.csv) after its header, as lists of strings."""
+    with open(path, newline="") as f:
+        return [row for row in csv.reader(f)][1:]
+
+
 @pytest.fixture(scope="session")
 def read_eval_csv():
     """read_eval_csv(path) -> (header, rows as lists of strings)."""

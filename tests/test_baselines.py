@@ -4,16 +4,14 @@ bad input), the same seed giving the same run, a resumed run that is the run tha
 calibration's one-atom distribution, and learning Pendulum. The machinery they share with the six
 is tested once (tests/test_run.py, tests/test_checkpoint.py, ...)."""
 
-import csv
 import dataclasses
 import math
 import os
-import shutil
 
 import pytest
 import torch
 
-from tests.conftest import TINY, interrupted_run, load_algo, save_as_from_cuda, train_in_process
+from tests.conftest import TINY, interrupted_run, load_algo, read_rows, save_as_from_cuda, train_in_process
 from utils.run import RunArgs
 
 BASELINES = ["td3", "sac"]
@@ -29,10 +27,6 @@ def baseline(request):
 def name_of(module):
     return module.__name__.removeprefix("algos_")
 
-
-def read_rows(path):
-    with open(path, newline="") as f:
-        return [row for row in csv.reader(f)][1:]
 
 
 def test_exposes_the_names_of_its_siblings(baseline):
@@ -131,7 +125,6 @@ def test_resumed_run_is_the_run_that_never_stopped(baseline, tmp_path):
     for net in ("actor", "critic"):
         for key, value in models[0][net].items():
             assert torch.equal(models[1][net][key], value), (net, key)
-    shutil.rmtree(tmp_path / "whole")
 
 
 @pytest.mark.parametrize("name", BASELINES)

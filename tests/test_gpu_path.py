@@ -8,7 +8,6 @@ tested in tests/test_checkpoint.py. The tests marked `needs_cuda` run the script
 saying why, where torch sees no GPU.
 """
 
-import csv
 import os
 import shutil
 import subprocess
@@ -18,7 +17,7 @@ import types
 import pytest
 import torch
 
-from tests.conftest import REPO_ROOT, interrupted_run, load_algo, load_bench, save_as_from_cuda, tensors, tiny_for
+from tests.conftest import REPO_ROOT, interrupted_run, load_algo, load_bench, read_rows, save_as_from_cuda, tensors, tiny_for
 
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(),
                                 reason="needs a CUDA GPU: torch.cuda.is_available() is False here")
@@ -36,10 +35,6 @@ def run_args(algo, output_dir, **overrides) -> dict:
                 checkpoint_freq=CHECKPOINT_AT, cuda=False, output_dir=str(output_dir), run_name="run")
     return {**args, **overrides}
 
-
-def read_rows(path):
-    with open(path, newline="") as f:
-        return [row for row in csv.reader(f)][1:]
 
 
 def test_a_gpu_checkpoint_resumes_on_the_cpu_from_the_command_line(tmp_path, run_script):

@@ -2,11 +2,10 @@
 resuming run's, not the one saved (issue 24). Faked on the CPU: a GPU run's checkpoint is a CPU-eager
 run's with capturable=True saved in its optimisers' param groups (and their steps as device tensors)."""
 
-import csv
 
 import torch
 
-from tests.conftest import interrupted_run, load_algo, save_as_from_cuda, tiny_for
+from tests.conftest import interrupted_run, load_algo, read_rows, save_as_from_cuda, tiny_for
 from utils.checkpoint import set_capturable
 
 STEPS, CHECKPOINT_AT, EVAL_FREQ = 200, 100, 50
@@ -17,10 +16,6 @@ def run_args(name, output_dir, **overrides):
     return {**tiny_for(name), "env": "Pendulum-v1", "total_timesteps": STEPS, "eval_freq": EVAL_FREQ,
             "checkpoint_freq": CHECKPOINT_AT, "cuda": False, "output_dir": str(output_dir), "run_name": "run", **overrides}
 
-
-def read_eval_rows(path):
-    with open(path, newline="") as f:
-        return [row for row in csv.reader(f)][1:]
 
 
 def with_capturable(ckpt, names, capturable: bool):
@@ -58,7 +53,7 @@ def test_a_gpu_checkpoint_resumes_on_the_cpu_eagerly(tmp_path):
         save_as_from_cuda(with_capturable(torch.load(ckpt_path, weights_only=True), OPTIMISERS[name], True), ckpt_path)
         result = algo.train(algo.Args(**dict(args, resume=True)))
         assert result["steps"] == STEPS
-        rows = read_eval_rows(f"{run_dir}/eval.csv")
+        rows = read_rows(f"{run_dir}/eval.csv")
         assert [int(r[0]) for r in rows] == [50, 100, 150, 200]
 
 

@@ -11,15 +11,16 @@ so that a check (bench/gpu_check.py) can tell a captured run from one that fell 
 import logging
 import sys
 
+import torch
+
 EVENTS = []  # what compile_update, CapturedUpdate and maybe_compile did, in order
 
 
-def maybe_compile(fn, enabled: bool, cuda_graphs: bool = False):
-    """torch.compile(fn) if enabled, with mode="reduce-overhead" (CUDA graphs: the whole function one
-    launch) when cuda_graphs; should compiling fail (no C++ compiler, say), fn itself, with a warning."""
+def maybe_compile(fn, enabled: bool):
+    """torch.compile(fn) if enabled (mode None: on CUDA, CapturedUpdate makes the graph); should
+    compiling fail (no C++ compiler, say), fn itself, with a warning."""
     if not enabled:
         return fn
-    import torch
     import torch._inductor.config  # here, not at the top: --help and a bad flag need no compiler (1-2 s)
 
     from utils.risk import keep_bisection_eager
@@ -31,7 +32,7 @@ def maybe_compile(fn, enabled: bool, cuda_graphs: bool = False):
     torch._inductor.config.cpp.use_decompose_tanh = True
     # dynamo says, once a run, that it ignores the optimisers' profiler hooks: nothing to act on
     logging.getLogger("torch._dynamo.variables.ctx_manager").setLevel(logging.ERROR)
-    compiled = torch.compile(fn, dynamic=False, mode="reduce-overhead" if cuda_graphs else None)
+    compiled = torch.compile(fn, dynamic=False)
 
     def call(*args):
         nonlocal compiled
@@ -56,8 +57,6 @@ def compiled_kernel(fn, enabled: bool):
     fused the target's computation into their loop (td3_iqn at N = 100: 17 against 45 steps/s)."""
     if not enabled:
         return fn
-    import torch
-
     return torch.compiler.disable(maybe_compile(fn, True), recursive=False)
 
 
@@ -93,10 +92,10 @@ class CapturedUpdate:
         self.fn, self.name, self.calls, self.graph = fn, name, 0, None
 
     def __call__(self, *args):
-        import torch
-
+        if self.graph is False:  # a failed capture: fn as it is, from now on
+            return self.fn(*args)
         self.calls += 1
-        if self.graph is False or self.calls <= self.WARMUP:  # warm-up, or after a failed capture
+        if self.calls <= self.WARMUP:
             stream = torch.cuda.Stream()
             stream.wait_stream(torch.cuda.current_stream())
             with torch.cuda.stream(stream):
@@ -114,7 +113,7 @@ class CapturedUpdate:
                       f"{str(e).splitlines()[0][:200]}); running it compiled, uncaptured", file=sys.stderr)
                 EVENTS.append(f"fallback uncaptured {self.name}: {type(e).__name__}")
                 self.graph = False
-                return self(*args)  # the uncaptured path from now on
+                return self.fn(*args)
             self.graph = graph
             EVENTS.append(f"captured {self.name}")
         for static, arg in zip(self.static_inputs, args):
