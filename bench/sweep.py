@@ -402,19 +402,25 @@ def run_local(runs: list, settings: Settings, jobs: int, threads: int, gpus: lis
 # ---------------------------------------------------------------------------------------------
 
 
-def sbatch_command(args, settings: Settings, n_tasks: int, manifest: Path) -> list:
-    """`sbatch ... TEMPLATE python bench/sweep.py --slurm-task MANIFEST`: the template's last line
-    runs the task's command, which it gets as its arguments."""
+def sbatch_array(args, output_dir: str, n_tasks: int, task: list) -> list:
+    """`sbatch ... TEMPLATE TASK...`: a job array of n_tasks tasks, each running the command `task`
+    (the template's last line runs its arguments); its logs in OUTPUT_DIR/slurm/. bench/tune.py's
+    workers are submitted with it too."""
     limit = f"%{args.array_parallel}" if args.array_parallel else ""
     cmd = ["sbatch", "--parsable", f"--array=0-{n_tasks - 1}{limit}",
-           f"--output={Path(settings.output_dir).resolve() / 'slurm' / '%A_%a.out'}"]
+           f"--output={Path(output_dir).resolve() / 'slurm' / '%A_%a.out'}"]
     for flag in ["partition", "time", "cpus_per_task", "gpus", "account", "mem", "qos"]:
         value = getattr(args, flag)
         if value is not None:
             cmd.append(f"--{flag.replace('_', '-')}={value}")
     cmd += shlex.split(args.sbatch_args or "")
-    return cmd + [str(Path(args.template).resolve()), settings.python, str(Path(__file__).resolve()),
-                  "--slurm-task", str(manifest)]
+    return cmd + [str(Path(args.template).resolve()), *task]
+
+
+def sbatch_command(args, settings: Settings, n_tasks: int, manifest: Path) -> list:
+    """`sbatch ... TEMPLATE python bench/sweep.py --slurm-task MANIFEST`: task i runs run i."""
+    return sbatch_array(args, settings.output_dir, n_tasks,
+                        [settings.python, str(Path(__file__).resolve()), "--slurm-task", str(manifest)])
 
 
 def submit_slurm(args, runs: list, settings: Settings) -> int:
@@ -519,6 +525,14 @@ def parse_args(argv):
     local.add_argument("--threads", type=int, default=None, help="torch threads per run (default: cores / jobs)")
     slurm = p.add_argument_group("on a SLURM cluster (values go to sbatch; unset ones are the cluster's defaults)")
     slurm.add_argument("--slurm", action="store_true", help="submit the unfinished runs as one job array through sbatch")
+    add_sbatch_flags(slurm)
+    p.add_argument("--slurm-task", metavar="MANIFEST", help=argparse.SUPPRESS)  # inside an array task
+    args = p.parse_args(argv)
+    return args, extra
+
+
+def add_sbatch_flags(slurm):
+    """The flags that go to sbatch (sbatch_array reads them); bench/tune.py has them too."""
     slurm.add_argument("--partition")
     slurm.add_argument("--time", help="time limit of each task, e.g. 24:00:00")
     slurm.add_argument("--cpus-per-task", type=int, help="CPUs of each task; its run gets as many torch threads")
@@ -530,9 +544,6 @@ def parse_args(argv):
     slurm.add_argument("--sbatch-args", help="more sbatch flags, one string: '--constraint=a100 --nice=10'")
     slurm.add_argument("--template", default=str(Path(__file__).parent / "slurm_job.sh"),
                        help="job script to submit; copy bench/slurm_job.sh and edit it (module loads, venv)")
-    p.add_argument("--slurm-task", metavar="MANIFEST", help=argparse.SUPPRESS)  # inside an array task
-    args = p.parse_args(argv)
-    return args, extra
 
 
 def main(argv=None) -> int:

@@ -1,0 +1,254 @@
+"""Tests of benchmark.sh --tune (bench/tune.py, bench/tune_report.py): optuna studies whose trials are
+runs of a script.
+
+Where the test is about the tuner's bookkeeping (pruning, retries, SLURM, bad input), the trials are
+runs of tests/tune_fake/fake.py, a stand-in script whose returns are known in advance (no torch, a
+fraction of a second a trial), so that which trial the median pruner stops is certain. The interrupted
+study runs the real sac_qr on Pendulum-v1: its trials resume from the script's own checkpoint.pt.
+"""
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import load_bench
+from tests.test_benchmark import BENCHMARK, TIMEOUT_S, benchmark, read_csv_rows as read_rows, slurm, squeue  # noqa: F401 (slurm: a fixture)
+
+optuna = pytest.importorskip("optuna")
+from optuna.trial import TrialState  # noqa: E402
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+FAKE = ["--algos", "fake", "--algos-dir", str(REPO_ROOT / "tests" / "tune_fake"), "--envs", "Fake-v0",
+        "--total-timesteps", "1000", "--eval-freq", "100"]
+STUDY = "Fake-v0__fake__N7"  # fake is not an expected-value script: it gets the default N
+# sac_qr in seconds: 1200 steps of Pendulum-v1, small networks, a checkpoint at every evaluation
+REAL = ["--algos", "sac_qr", "--envs", "Pendulum-v1", "--n-quantiles", "5", "--total-timesteps", "1200",
+        "--eval-freq", "200", "--eval-episodes", "1", "--", "--hidden-dim", "32", "--batch-size", "32",
+        "--learning-starts", "100", "--no-compile", "--calibration-episodes", "0", "--checkpoint-freq", "200"]
+
+
+def tune(*args, **kwargs) -> subprocess.CompletedProcess:
+    return benchmark("--tune", *args, **kwargs)
+
+
+def trials_of(storage: str, name: str = STUDY) -> list:
+    """The trials of a study; storage as --storage takes it (journal:FILE too)."""
+    storage = load_bench("tune").open_storage(storage)
+    return optuna.load_study(study_name=name, storage=storage).get_trials(deepcopy=False)
+
+
+def count(trials, *states) -> int:
+    return sum(t.state in states for t in trials)
+
+
+def test_a_study_prunes_and_writes_its_tables_and_figures(tmp_path):
+    out = tmp_path / "tune"
+    proc = tune(*FAKE, "--trials", 9, "--jobs", 2, "--output-dir", out)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    trials = trials_of(f"sqlite:///{out}/tune.db")
+    assert count(trials, TrialState.COMPLETE, TrialState.PRUNED) == 9 and len(trials) == 9
+    # trial 8 scores -1000 (fake.py) and starts when at least 5 trials have completed: pruned at the
+    # first evaluation after the warm-up (a third of 1000 steps), its process stopped there
+    pruned = {t.number: t for t in trials if t.state == TrialState.PRUNED}
+    assert 8 in pruned, [(t.number, t.state) for t in trials]
+    folder = out / STUDY / "trial_0008"
+    record = json.loads((folder / "pruned.json").read_text())
+    assert record["step"] == 400 and record["score"] == -1000.0
+    assert not (folder / "summary.json").exists()
+    assert max(int(row["step"]) for row in read_rows(folder / "eval.csv")) < 1000
+    for t in trials:
+        config = json.loads((out / STUDY / f"trial_{t.number:04d}" / "config.json").read_text())
+        assert config["learning_rate"] == t.params["learning_rate"] and config["seed"] == 1
+    complete = [t for t in trials if t.state == TrialState.COMPLETE]
+    for t in complete:  # the score: the mean of the last 5 evaluations
+        rows = read_rows(out / STUDY / f"trial_{t.number:04d}" / "eval.csv")
+        assert t.value == pytest.approx(sum(float(r["mean_return"]) for r in rows[-5:]) / 5)
+
+    rows = read_rows(out / STUDY / "tune.csv")
+    assert [int(r["number"]) for r in rows] == list(range(9))
+    assert {r["state"] for r in rows} == {"complete", "pruned"} and rows[8]["steps"] == "400"
+    for name in ["tune.md", "history.png", "intermediate.png"]:
+        assert (out / STUDY / name).stat().st_size > 0, name
+    assert not (out / STUDY / "importances.png").exists()  # one parameter: no importances
+    best = max(complete, key=lambda t: t.value)
+    summary = read_rows(out / "tune.csv")
+    assert len(summary) == 1 and summary[0]["parameter"] == "learning_rate" and summary[0]["default"] == "0.001"
+    assert float(summary[0]["best"]) == best.params["learning_rate"]
+    assert float(summary[0]["best_over_default"]) == pytest.approx(best.params["learning_rate"] / 1e-3)
+    assert f"`--learning-rate {best.params['learning_rate']:.3g}`" in (out / "tune.md").read_text()
+
+    # the same command again: the study has its 9 trials, nothing runs
+    again = tune(*FAKE, "--trials", 9, "--jobs", 2, "--output-dir", out)
+    assert again.returncode == 0 and "started" not in again.stdout, again.stdout + again.stderr
+    assert len(trials_of(f"sqlite:///{out}/tune.db")) == 9
+
+
+def test_two_parameters_give_importances_and_the_shared_set(tmp_path):
+    space = tmp_path / "space.yaml"
+    space.write_text("learning_rate: {distribution: log_uniform, low: 1.0e-4, high: 1.0e-2}\n"
+                     "hidden-dim: {distribution: int, low: 16, high: 64}\n")
+    out = tmp_path / "tune"
+    proc = tune(*FAKE, "--trials", 6, "--jobs", 1, "--search-space", space, "--output-dir", out, "--", "--delay", 0)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    trials = trials_of(f"sqlite:///{out}/tune.db")
+    assert all(16 <= t.params["hidden_dim"] <= 64 for t in trials)
+    assert (out / STUDY / "importances.png").exists()
+    complete = [t for t in trials if t.state == TrialState.COMPLETE]
+    best = max(complete, key=lambda t: t.value)
+    # one study: the shared hidden_dim is its best's (the median of one)
+    assert f"hidden_dim {best.params['hidden_dim']}" in (out / "tune.md").read_text()
+
+
+def test_an_interrupted_study_of_the_real_script_continues_where_it_stopped(tmp_path):
+    out = tmp_path / "tune"
+    args = ["--trials", 4, "--jobs", 2, "--threads", 1, "--output-dir", out, *REAL]
+    proc = subprocess.Popen(["bash", str(BENCHMARK), "--tune", *map(str, args)], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHON": sys.executable})
+    study = out / "Pendulum-v1__sac_qr__N5"
+    deadline = time.time() + TIMEOUT_S
+    # Ctrl-C once a trial has finished and a running one has a checkpoint to resume from
+    storage = f"sqlite:///{out}/tune.db"
+
+    def complete_and_checkpointed():
+        trials = trials_of(storage, study.name) if (out / "tune.json").exists() else []
+        return count(trials, TrialState.COMPLETE) and [p for p in study.glob("*/checkpoint.pt")
+                                                       if not (p.parent / "summary.json").exists()]
+
+    while not complete_and_checkpointed():
+        assert time.time() < deadline and proc.poll() is None, proc.stdout.read() if proc.poll() is not None else ""
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    output = proc.communicate(timeout=TIMEOUT_S)[0]
+    assert proc.returncode == 130, output
+    assert "queued to resume" in output and "run the same command again" in output
+    before = trials_of(storage, study.name)
+    finished = {t.user_attrs["folder"] for t in before if t.state == TrialState.COMPLETE}
+    waiting = [t for t in before if t.state == TrialState.WAITING]
+    assert finished and waiting and count(before, TrialState.RUNNING) == 0
+    for t in waiting:  # queued with the interrupted trial's parameters and folder
+        old = before[t.user_attrs["retry_of"]]
+        assert old.state == TrialState.FAIL and t.user_attrs["folder"] == old.user_attrs["folder"]
+        assert t.system_attrs["fixed_params"] == old.params  # a queued trial's parameters, until asked
+
+    checkpointed = {t.user_attrs["folder"] for t in waiting if (study / t.user_attrs["folder"] / "checkpoint.pt").exists()}
+    assert checkpointed
+
+    again = tune(*args)
+    assert again.returncode == 0, again.stdout + again.stderr
+    after = trials_of(storage, study.name)
+    assert count(after, TrialState.COMPLETE, TrialState.PRUNED) == 4
+    for t in waiting:  # each ran again in its folder, from its checkpoint if it had one
+        retry = next(r for r in after if r.number == t.number)
+        assert retry.state in (TrialState.COMPLETE, TrialState.PRUNED)
+        assert retry.params == before[t.user_attrs["retry_of"]].params
+        log = (study / t.user_attrs["folder"] / "run.log").read_text()
+        assert ("resume from checkpoint.pt" in log) == (t.user_attrs["folder"] in checkpointed)
+    for folder in finished:  # a finished trial never ran again
+        assert (study / folder / "run.log").read_text().count("=== ") == 2  # its start, its exit
+    for t in after:
+        if t.state == TrialState.COMPLETE:
+            assert t.user_attrs["steps"] == 1200
+            assert json.loads((study / t.user_attrs["folder"] / "config.json").read_text())["learning_rate"] == \
+                t.params["learning_rate"]
+    assert (study / "tune.md").exists() and (out / "tune.md").exists()
+
+
+def test_a_killed_workers_trial_fails_and_is_queued_again_once(tmp_path):
+    tune_module = load_bench("tune")
+    storage = f"sqlite:///{tmp_path}/tune.db"
+    study = optuna.create_study(study_name="s", storage=storage, direction="maximize")
+    trial = study.ask()
+    trial.suggest_float("learning_rate", 1e-5, 1e-2, log=True)
+    trial.set_user_attr("folder", "trial_0000")
+    trial.set_user_attr("heartbeat", time.time() - tune_module.STALE_S - 1)  # its worker died
+    fresh = study.ask()
+    fresh.set_user_attr("heartbeat", time.time())  # a live worker's
+    tune_module.retry_stale(study)
+    tune_module.retry_stale(study)  # a second worker looking after the first: nothing more
+    trials = study.get_trials(deepcopy=False)
+    assert [t.state for t in trials] == [TrialState.FAIL, TrialState.RUNNING, TrialState.WAITING]
+    assert trials[2].user_attrs == {"folder": "trial_0000", "retry_of": 0, "why": "its worker stopped"}
+    assert trials[2].system_attrs["fixed_params"] == trials[0].params
+
+
+@pytest.mark.parametrize("space, message", [
+    ({"learning_rat": {"distribution": "log_uniform", "low": 1e-5, "high": 1e-2}}, "fake has no flag --learning-rat"),
+    ({"learning_rate": {"distribution": "log_uniform", "low": 1e-2, "high": 1e-5}}, "must be below high"),
+    ({"learning_rate": {"distribution": "log_uniform", "low": 0, "high": 1e-2}}, "a log scale needs low above 0"),
+    ({"learning_rate": {"distribution": "normal", "low": 0, "high": 1}}, "needs a distribution"),
+    ({"hidden_dim": {"distribution": "int", "low": 16.5, "high": 64}}, "needs whole low and high"),
+    ({"hidden_dim": {"distribution": "categorical", "choices": []}}, "non-empty list of choices"),
+    ({"seed": {"distribution": "int", "low": 1, "high": 9}}, "the tuner sets --seed itself"),
+], ids=["unknown", "empty-range", "log-of-zero", "distribution", "int", "choices", "controlled"])
+def test_a_bad_search_space_is_one_error_and_leaves_the_study_untouched(tmp_path, assert_error_exit, space, message):
+    out = tmp_path / "tune"
+    assert tune(*FAKE, "--trials", 1, "--jobs", 1, "--output-dir", out).returncode == 0
+    db = out / "tune.db"
+    digest = hashlib.sha256(db.read_bytes()).hexdigest()
+    file = tmp_path / "space.json"
+    file.write_text(json.dumps(space))
+    proc = tune(*FAKE, "--trials", 2, "--jobs", 1, "--search-space", file, "--output-dir", out)
+    assert message in assert_error_exit(proc, code=2)
+    assert hashlib.sha256(db.read_bytes()).hexdigest() == digest
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--storage", "sqlite:////no/such/folder/tune.db"], "cannot open the storage sqlite:////no/such/folder/tune.db"),
+    (["--storage", "postgresql://nobody@127.0.0.1:1/tune"], "cannot open the storage postgresql://"),
+    (["--search-space", "/no/such/space.yaml"], "cannot read the search space"),
+    (["--total-timesteps", "50"], "below --eval-freq"),
+    (["--", "--learning-rate", "1e-3"], "--learning-rate after -- is set by the tuner (tuned)"),
+    (["--", "--seed", "3"], "--seed after -- is set by the tuner (per trial)"),
+], ids=["sqlite-folder", "postgresql", "space-file", "no-evaluation", "tuned-flag", "controlled-flag"])
+def test_bad_flags_are_one_error(tmp_path, assert_error_exit, args, message):
+    proc = tune(*FAKE, "--trials", 1, "--output-dir", tmp_path / "tune", *args)
+    assert message in assert_error_exit(proc, code=2)
+    assert not (tmp_path / "tune" / "tune.json").exists()
+
+
+def test_a_study_run_with_other_settings_is_refused(tmp_path, assert_error_exit):
+    out = tmp_path / "tune"
+    assert tune(*FAKE, "--trials", 1, "--jobs", 1, "--output-dir", out).returncode == 0
+    digest = hashlib.sha256((out / "tune.db").read_bytes()).hexdigest()
+    other = [*FAKE[:FAKE.index("--total-timesteps")], "--total-timesteps", "500", "--eval-freq", "100"]
+    proc = tune(*other, "--trials", 2, "--output-dir", out)
+    assert "was run with" in assert_error_exit(proc, code=2)
+    assert hashlib.sha256((out / "tune.db").read_bytes()).hexdigest() == digest
+
+
+def test_a_script_that_refuses_its_flags_stops_the_study(tmp_path, assert_error_exit):
+    # fake.py exits 2 above a learning rate of 1: the first trial says why, the tuner stops
+    space = tmp_path / "space.json"
+    space.write_text(json.dumps({"learning_rate": {"distribution": "uniform", "low": 2, "high": 3}}))
+    proc = tune(*FAKE, "--trials", 5, "--jobs", 1, "--search-space", space, "--output-dir", tmp_path / "tune")
+    assert "fake refused its flags (exit 2: error: --learning-rate must be at most 1)" in assert_error_exit(proc, code=2)
+    assert len(trials_of(f"sqlite:///{tmp_path}/tune/tune.db")) == 1
+
+
+def test_a_slurm_array_of_workers_shares_one_study(slurm, tmp_path):  # noqa: F811
+    out = tmp_path / "tune"
+    storage = f"journal:{out}/journal.log"  # a journal file: what a shared file system holds best
+    study = [*FAKE, "--trials", 8, "--storage", storage, "--output-dir", out]
+    args = [*study, "--slurm", "--jobs", 2, "--cpus-per-task", 1, "--", "--delay", 0.3]
+    proc = tune(*args, env=slurm)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    job_id = proc.stdout.split("submitted job array ")[1].split(":")[0]
+    deadline = time.time() + TIMEOUT_S
+    while squeue(job_id, slurm):
+        assert time.time() < deadline, f"the array did not finish: {squeue(job_id, slurm)}"
+        time.sleep(1)
+    trials = trials_of(storage)
+    assert count(trials, TrialState.COMPLETE, TrialState.PRUNED) >= 8
+    workers = {t.user_attrs["worker"] for t in trials}
+    assert len(workers) == 2, workers  # both tasks pulled trials
+    for task in [0, 1]:
+        assert "trial" in (out / "slurm" / f"{job_id}_{task}.out").read_text()
+    report = tune(*study, "--report", "--", "--delay", 0.3)
+    assert report.returncode == 0 and (out / STUDY / "tune.md").exists(), report.stdout + report.stderr
