@@ -8,7 +8,9 @@
 #
 # benchmark.sh gives this script the task's command as its arguments:
 #     PYTHON bench/sweep.py --slurm-task MANIFEST
-# which runs run number $SLURM_ARRAY_TASK_ID of MANIFEST with --resume, unless it has finished.
+# which runs run number $SLURM_ARRAY_TASK_ID of MANIFEST with --resume, unless it has finished;
+# benchmark.sh --tune --slurm: PYTHON bench/tune.py --worker DIR/tune.json, a worker that pulls trials
+# from the studies until each has its budget.
 #
 #SBATCH --job-name=distrl-bench
 #SBATCH --requeue

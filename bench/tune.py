@@ -3,9 +3,11 @@ study per (environment, algorithm, N), each trial a real run of the algorithm's 
 median pruner, on this machine or as a SLURM job array of workers.
 
     ./benchmark.sh --tune [flags] [-- flags for every trial's script]     (benchmark.sh calls this)
+    ./benchmark.sh --tune                                                  the paper's protocol: 18 studies
     ./benchmark.sh --tune --report [the same flags]                        only the tables and figures
 
-The protocol (defaults the paper's): --trials 105 hyperparameter sets per study, each trained for up
+The protocol (defaults the paper's): a study for each of the six distributional scripts at N = 7, 51
+and 100 on HumanoidBulletEnv-v0; --trials 105 hyperparameter sets per study, each trained for up
 to --total-timesteps 500000 steps, evaluated every --eval-freq steps; optuna's median pruner, which
 may stop a trial from a third of its steps on, once 5 trials have finished; optuna's TPE sampler,
 seeded. The search space is what the paper adapted, the learning rate (and FQF's fraction-proposal
@@ -46,6 +48,9 @@ if str(Path(__file__).resolve().parent) not in sys.path:  # sweep.py and tune_re
 import sweep  # noqa: E402
 from sweep import INTERRUPTED, REPO_ROOT, Attempt, Run, Settings, StopSignal, UserError, lock_run, plural  # noqa: E402
 
+# The paper's protocol: every base algorithm x fraction strategy x N, on Humanoid alone
+PAPER_ALGOS = [algo for algo in sweep.ALGOS if algo not in sweep.EXPECTED_VALUE]
+PAPER_ENV = "HumanoidBulletEnv-v0"
 TRIALS = 105  # the paper's budget: 105 hyperparameter sets per variant
 TOTAL_TIMESTEPS = 500_000  # each set trained for up to 5e5 steps
 PRUNE_AFTER = 1 / 3  # the median pruner from a third of the steps on
@@ -497,10 +502,11 @@ def parse_args(argv):
         epilog="flags after a lone -- go to every trial's script, e.g.  benchmark.sh --tune -- --hidden-dim 64\n"
                "optuna-dashboard (pip install optuna-dashboard) opens the same storage in a browser:\n"
                "  optuna-dashboard sqlite:///runs/tune/tune.db")
-    p.add_argument("--algos", default="sac_qr", help="algorithms, one study each (default: sac_qr)")
-    p.add_argument("--envs", default="HumanoidBulletEnv-v0", help="environments (default: the paper's Humanoid)")
-    p.add_argument("--n-quantiles", default="7", help="numbers of quantiles, one study each (default: 7; "
-                   "td3 and sac have none)")
+    p.add_argument("--algos", default=" ".join(PAPER_ALGOS),
+                   help="algorithms, a study each (default: the six distributional ones, as the paper tuned)")
+    p.add_argument("--envs", default=PAPER_ENV, help="environments (default: the paper's tuning task, Humanoid)")
+    p.add_argument("--n-quantiles", default=" ".join(map(str, sweep.N_QUANTILES)),
+                   help="numbers of quantiles, a study each (default: 7 51 100; td3 and sac have none)")
     p.add_argument("--trials", type=int, default=TRIALS, help="finished or pruned trials per study (default: 105)")
     p.add_argument("--total-timesteps", type=int, default=TOTAL_TIMESTEPS, help="steps of a trial (default: 5e5)")
     p.add_argument("--eval-freq", type=int, default=sweep.EVAL_FREQ, help="evaluate every this many steps (default: 1000)")
