@@ -26,8 +26,8 @@ from optuna.trial import TrialState  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 FAKE = ["--algos", "fake", "--algos-dir", str(REPO_ROOT / "tests" / "tune_fake"), "--envs", "Fake-v0",
-        "--total-timesteps", "1000", "--eval-freq", "100"]
-STUDY = "Fake-v0__fake__N7"  # fake is not an expected-value script: it gets the default N
+        "--n-quantiles", "7", "--total-timesteps", "1000", "--eval-freq", "100"]
+STUDY = "Fake-v0__fake__N7"
 # sac_qr in seconds: 1200 steps of Pendulum-v1, small networks, a checkpoint at every evaluation
 REAL = ["--algos", "sac_qr", "--envs", "Pendulum-v1", "--n-quantiles", "5", "--total-timesteps", "1200",
         "--eval-freq", "200", "--eval-episodes", "1", "--", "--hidden-dim", "32", "--batch-size", "32",
@@ -241,13 +241,25 @@ def test_a_slurm_array_of_workers_shares_one_study(slurm, tmp_path):  # noqa: F8
     assert proc.returncode == 0, proc.stdout + proc.stderr
     job_id = proc.stdout.split("submitted job array ")[1].split(":")[0]
     deadline = time.time() + TIMEOUT_S
+    # requeue task 0 in the middle of a trial, as a preemption would: its trial must be queued again
+    log0 = out / "slurm" / f"{job_id}_0.out"
+    while not (log0.exists() and log0.read_text().count("started in") >= 2):
+        assert time.time() < deadline, "task 0 never started its second trial"
+        time.sleep(0.1)
+    subprocess.run(["scontrol", "requeue", f"{job_id}_0"], env=slurm, check=True, capture_output=True)
     while squeue(job_id, slurm):
         assert time.time() < deadline, f"the array did not finish: {squeue(job_id, slurm)}"
+        # a requeued task waits ~2 minutes before it may start again; let it start now
+        subprocess.run(["scontrol", "update", f"JobId={job_id}_0", "StartTime=now"], env=slurm, capture_output=True)
         time.sleep(1)
     trials = trials_of(storage)
     assert count(trials, TrialState.COMPLETE, TrialState.PRUNED) >= 8
+    retried = [t for t in trials if t.user_attrs.get("why") == "interrupted"]
+    assert retried and all(t.state in (TrialState.COMPLETE, TrialState.PRUNED) for t in retried), \
+        [(t.number, t.state, t.user_attrs) for t in trials]
+    assert "queued to resume" in log0.read_text()
     workers = {t.user_attrs["worker"] for t in trials}
-    assert len(workers) == 2, workers  # both tasks pulled trials
+    assert len(workers) >= 2, workers  # both tasks pulled trials (task 0 twice: before and after its requeue)
     for task in [0, 1]:
         assert "trial" in (out / "slurm" / f"{job_id}_{task}.out").read_text()
     report = tune(*study, "--report", "--", "--delay", 0.3)
