@@ -240,9 +240,9 @@ def protocol(config: dict, spec: dict) -> dict:
         {"space": spec["space"]}
 
 
-def prepare_studies(config: dict):
+def prepare_studies(config: dict, create: bool = True):
     """Open the storage and check every existing study's protocol first, then create the missing
-    studies: a refused command leaves every study as it was."""
+    studies (unless not `create`): a refused command leaves every study as it was."""
     import optuna
     try:
         storage = open_storage(config["storage"])
@@ -255,7 +255,7 @@ def prepare_studies(config: dict):
             if old != protocol(config, spec):
                 raise UserError(f"study {spec['name']} in {config['storage']} was run with {old}, not "
                                 f"{protocol(config, spec)}: use another --output-dir or --storage")
-    for spec in config["studies"]:
+    for spec in config["studies"] if create else []:
         if spec["name"] not in existing:
             study = optuna.create_study(study_name=spec["name"], storage=storage, direction="maximize")
             study.set_user_attr("protocol", protocol(config, spec))
@@ -589,7 +589,7 @@ def main(argv=None) -> int:
         raise UserError("--jobs and --threads must be at least 1")
     Path(config["output_dir"]).mkdir(parents=True, exist_ok=True)  # the default storage's folder
     quiet_optuna()
-    prepare_studies(config)
+    prepare_studies(config, create=not args.report)
     if args.report:
         import tune_report
         return tune_report.write(config)

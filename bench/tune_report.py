@@ -15,7 +15,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from tune import SCORE_EVALS, TRIAL_SEED, folder_of, load, protocol, quiet_optuna
+from tune import SCORE_EVALS, TRIAL_SEED, folder_of, load, quiet_optuna
 
 COLUMNS = ["number", "state", "score", "steps", "wall_s", "folder", "note"]
 
@@ -151,8 +151,10 @@ def write(config: dict) -> int:
     out = Path(config["output_dir"])
     bests, rows = {}, []
     for spec in config["studies"]:
-        study = load(config, spec)
-        if study.user_attrs.get("protocol") != protocol(config, spec):
+        try:
+            study = load(config, spec)
+        except KeyError:  # --report of a study not started
+            print(f"  {spec['name']}: no such study in {config['storage']}")
             continue
         bests[spec["name"]] = best = write_study(config, spec, study)
         for name in spec["space"]:
