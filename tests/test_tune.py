@@ -178,6 +178,15 @@ def test_a_killed_workers_trial_fails_and_is_queued_again_once(tmp_path):
     assert trials[2].system_attrs["fixed_params"] == trials[0].params
 
 
+@pytest.fixture(scope="module")
+def one_trial(tmp_path_factory):
+    """The output folder of a study of one finished trial (the tests that use it must leave it as it is)."""
+    out = tmp_path_factory.mktemp("one_trial") / "tune"
+    proc = tune(*FAKE, "--trials", 1, "--jobs", 1, "--output-dir", out)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return out
+
+
 @pytest.mark.parametrize("space, message", [
     ({"learning_rat": {"distribution": "log_uniform", "low": 1e-5, "high": 1e-2}}, "fake has no flag --learning-rat"),
     ({"learning_rate": {"distribution": "log_uniform", "low": 1e-2, "high": 1e-5}}, "must be below high"),
@@ -187,9 +196,9 @@ def test_a_killed_workers_trial_fails_and_is_queued_again_once(tmp_path):
     ({"hidden_dim": {"distribution": "categorical", "choices": []}}, "non-empty list of choices"),
     ({"seed": {"distribution": "int", "low": 1, "high": 9}}, "the tuner sets --seed itself"),
 ], ids=["unknown", "empty-range", "log-of-zero", "distribution", "int", "choices", "controlled"])
-def test_a_bad_search_space_is_one_error_and_leaves_the_study_untouched(tmp_path, assert_error_exit, space, message):
-    out = tmp_path / "tune"
-    assert tune(*FAKE, "--trials", 1, "--jobs", 1, "--output-dir", out).returncode == 0
+def test_a_bad_search_space_is_one_error_and_leaves_the_study_untouched(one_trial, tmp_path, assert_error_exit,
+                                                                       space, message):
+    out = one_trial
     db = out / "tune.db"
     digest = hashlib.sha256(db.read_bytes()).hexdigest()
     file = tmp_path / "space.json"
@@ -213,9 +222,8 @@ def test_bad_flags_are_one_error(tmp_path, assert_error_exit, args, message):
     assert not (tmp_path / "tune" / "tune.json").exists()
 
 
-def test_a_study_run_with_other_settings_is_refused(tmp_path, assert_error_exit):
-    out = tmp_path / "tune"
-    assert tune(*FAKE, "--trials", 1, "--jobs", 1, "--output-dir", out).returncode == 0
+def test_a_study_run_with_other_settings_is_refused(one_trial, assert_error_exit):
+    out = one_trial
     digest = hashlib.sha256((out / "tune.db").read_bytes()).hexdigest()
     other = [*FAKE[:FAKE.index("--total-timesteps")], "--total-timesteps", "500", "--eval-freq", "100"]
     proc = tune(*other, "--trials", 2, "--output-dir", out)
