@@ -455,8 +455,13 @@ def run_local(config: dict, config_path: Path, jobs: int, threads: int) -> int:
           f"{threads} torch thread(s) each; storage {config['storage']}", flush=True)
     if jobs == 1:
         return work(config, 0, threads)
+    gpus = sweep.gpu_slots(config["extra_args"])  # several GPUs: worker i on GPU i mod their number
+    if gpus:
+        print(f"spread over {len(gpus)} GPUs: worker i gets CUDA_VISIBLE_DEVICES={gpus[0]}, {gpus[1]}, ...", flush=True)
     workers = [subprocess.Popen([sys.executable, __file__, "--worker", str(config_path), "--worker-index", str(i),
-                                 "--threads", str(threads)]) for i in range(jobs)]
+                                 "--threads", str(threads)],
+                                env={**os.environ, "CUDA_VISIBLE_DEVICES": gpus[i % len(gpus)]} if gpus else None)
+               for i in range(jobs)]
     stop = StopSignal()
     while any(w.poll() is None for w in workers) and not stop.name:
         time.sleep(0.2)

@@ -50,7 +50,8 @@ def count(trials, *states) -> int:
 
 def test_a_study_prunes_and_writes_its_tables_and_figures(tmp_path):
     out = tmp_path / "tune"
-    proc = tune(*FAKE, "--trials", 9, "--jobs", 2, "--output-dir", out)
+    # two GPUs named: each of the two workers runs its trials on one of them, as the sweep spreads runs
+    proc = tune(*FAKE, "--trials", 9, "--jobs", 2, "--output-dir", out, env={"CUDA_VISIBLE_DEVICES": "0,1"})
     assert proc.returncode == 0, proc.stdout + proc.stderr
     trials = trials_of(f"sqlite:///{out}/tune.db")
     assert count(trials, TrialState.COMPLETE, TrialState.PRUNED) == 9 and len(trials) == 9
@@ -63,9 +64,12 @@ def test_a_study_prunes_and_writes_its_tables_and_figures(tmp_path):
     assert record["step"] == 400 and record["score"] == -1000.0
     assert not (folder / "summary.json").exists()
     assert max(int(row["step"]) for row in read_rows(folder / "eval.csv")) < 1000
+    gpu_of_worker = {}
     for t in trials:
         config = json.loads((out / STUDY / f"trial_{t.number:04d}" / "config.json").read_text())
         assert config["learning_rate"] == t.params["learning_rate"] and config["seed"] == 1
+        gpu_of_worker.setdefault(t.user_attrs["worker"], set()).add(config["cuda_visible_devices"])
+    assert sorted(gpu_of_worker.values()) == [{"0"}, {"1"}]
     complete = [t for t in trials if t.state == TrialState.COMPLETE]
     for t in complete:  # the score: the mean of the last 5 evaluations
         rows = read_rows(out / STUDY / f"trial_{t.number:04d}" / "eval.csv")

@@ -41,7 +41,7 @@ def main():
     run_dir = os.path.join(args.output_dir, args.run_name)
     os.makedirs(run_dir, exist_ok=True)
     with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump(vars(args), f)
+        json.dump({**vars(args), "cuda_visible_devices": os.environ.get("CUDA_VISIBLE_DEVICES")}, f)
     checkpoint = os.path.join(run_dir, "checkpoint.json")
     step = 0
     if args.resume and os.path.exists(checkpoint):
