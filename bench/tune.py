@@ -359,8 +359,10 @@ def run_trial(config: dict, spec: dict, study, trial, threads: int, stop: StopSi
                 continue
             reported.add(step)
             trial.report(score(returns[:i + 1]), step)
-            if not ended and trial.should_prune():
+            if not ended and attempt.proc.poll() is None and trial.should_prune():
                 attempt.stop()
+                if (run_dir / "summary.json").exists():  # it finished meanwhile: a complete trial
+                    return finished(study, trial, attempt, read_returns(run_dir / "eval.csv"), label)
                 with open(run_dir / "pruned.json", "w") as f:
                     json.dump({"step": step, "score": score(returns[:i + 1]), "trial": trial.number,
                                "time": time.strftime("%Y-%m-%d %H:%M:%S")}, f, indent=1)

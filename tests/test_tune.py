@@ -51,7 +51,8 @@ def count(trials, *states) -> int:
 def test_a_study_prunes_and_writes_its_tables_and_figures(tmp_path):
     out = tmp_path / "tune"
     # two GPUs named: each of the two workers runs its trials on one of them, as the sweep spreads runs
-    proc = tune(*FAKE, "--trials", 9, "--jobs", 2, "--output-dir", out, env={"CUDA_VISIBLE_DEVICES": "0,1"})
+    proc = tune(*FAKE, "--trials", 9, "--jobs", 2, "--output-dir", out, "--", "--delay", 0.2,
+                env={"CUDA_VISIBLE_DEVICES": "0,1"})
     assert proc.returncode == 0, proc.stdout + proc.stderr
     trials = trials_of(f"sqlite:///{out}/tune.db")
     assert count(trials, TrialState.COMPLETE, TrialState.PRUNED) == 9 and len(trials) == 9
@@ -89,7 +90,7 @@ def test_a_study_prunes_and_writes_its_tables_and_figures(tmp_path):
     assert f"`--learning-rate {best.params['learning_rate']:.3g}`" in (out / "tune.md").read_text()
 
     # the same command again: the study has its 9 trials, nothing runs
-    again = tune(*FAKE, "--trials", 9, "--jobs", 2, "--output-dir", out)
+    again = tune(*FAKE, "--trials", 9, "--jobs", 2, "--output-dir", out, "--", "--delay", 0.2)
     assert again.returncode == 0 and "started" not in again.stdout, again.stdout + again.stderr
     assert len(trials_of(f"sqlite:///{out}/tune.db")) == 9
 
