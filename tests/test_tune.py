@@ -70,7 +70,7 @@ def test_a_study_prunes_and_writes_its_tables_and_figures(tmp_path):
         config = json.loads((out / STUDY / f"trial_{t.number:04d}" / "config.json").read_text())
         assert config["learning_rate"] == t.params["learning_rate"] and config["seed"] == 1
         gpu_of_worker.setdefault(t.user_attrs["worker"], set()).add(config["cuda_visible_devices"])
-    assert sorted(gpu_of_worker.values()) == [{"0"}, {"1"}]
+    assert sorted(map(sorted, gpu_of_worker.values())) == [["0"], ["1"]]
     complete = [t for t in trials if t.state == TrialState.COMPLETE]
     for t in complete:  # the score: the mean of the last 5 evaluations
         rows = read_rows(out / STUDY / f"trial_{t.number:04d}" / "eval.csv")
