@@ -25,7 +25,9 @@ How a trial runs (the same locally and on SLURM):
   with the same parameters and folder: it resumes from its checkpoint; a killed worker's trial (no
   heartbeat for STALE_S seconds) likewise, by the next worker that looks;
 - running the same command again continues every study: finished and pruned trials are kept,
-  queued ones run first, and it stops when each study has --trials finished or pruned trials.
+  queued ones run first, and it stops when each study has --trials finished or pruned trials;
+- --jobs K workers on a machine with several GPUs: worker i runs its trials on GPU i mod their number
+  (sweep.gpu_slots finds them, as for the sweep's runs).
 """
 
 import argparse
