@@ -58,7 +58,8 @@ def write_csv(path: Path, rows: list, columns: list):
 
 def figures(study, folder: Path, space: dict) -> list:
     """optuna's figures of one study, as PNGs: the optimisation history, the intermediate values (what
-    the pruner saw), the parameter importances (two or more parameters). Returns the files written."""
+    the pruner saw), the score against each parameter (slice), the parameter importances (two or more
+    parameters). Returns the files written."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -66,18 +67,22 @@ def figures(study, folder: Path, space: dict) -> list:
     from optuna.trial import TrialState
     complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
     made = []
-    plots = [("history.png", ov.plot_optimization_history), ("intermediate.png", ov.plot_intermediate_values)]
+    plots = [("history.png", ov.plot_optimization_history), ("intermediate.png", ov.plot_intermediate_values),
+             ("slice.png", ov.plot_slice)]  # slice: each complete trial's score against each parameter
     if len(space) >= 2 and len(complete) >= 2:
         plots.append(("importances.png", ov.plot_param_importances))
     for name, plot in plots:
-        if not complete and name == "history.png":
+        if not complete and name in ("history.png", "slice.png"):
             continue
         try:
             ax = plot(study)
         except Exception as e:  # too few trials for a figure: say so in tune.md, go on
             print(f"  {study.study_name}: no {name} ({str(e).splitlines()[0]})")
             continue
-        fig = (ax.flat[0] if hasattr(ax, "flat") else ax).figure
+        ax = ax.flat[0] if hasattr(ax, "flat") else ax
+        if name == "intermediate.png" and len(study.trials) > 10 and ax.get_legend():
+            ax.get_legend().remove()  # one entry per trial would crowd out the axes
+        fig = ax.figure
         fig.set_size_inches(7, 4.5)
         fig.tight_layout()
         fig.savefig(folder / name, dpi=110)

@@ -79,7 +79,7 @@ def test_a_study_prunes_and_writes_its_tables_and_figures(tmp_path):
     rows = read_rows(out / STUDY / "tune.csv")
     assert [int(r["number"]) for r in rows] == list(range(9))
     assert {r["state"] for r in rows} == {"complete", "pruned"} and rows[8]["steps"] == "400"
-    for name in ["tune.md", "history.png", "intermediate.png"]:
+    for name in ["tune.md", "history.png", "intermediate.png", "slice.png"]:
         assert (out / STUDY / name).stat().st_size > 0, name
     assert not (out / STUDY / "importances.png").exists()  # one parameter: no importances
     best = max(complete, key=lambda t: t.value)
