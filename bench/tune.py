@@ -61,6 +61,7 @@ SCORE_EVALS = 5  # a trial's score: the mean of its last 5 evaluations, the swee
 TRIAL_SEED = 1  # every trial the same seed: trials differ by their parameters alone
 HEARTBEAT_S = 30  # a running trial's worker writes its time this often ...
 STALE_S = 300  # ... and a trial whose heartbeat is older than this lost its worker: retried
+POLL_S = 0.2  # how often a worker reads its trial's eval.csv (a small file: cheap)
 FAILURES_IN_A_ROW = 3  # a worker whose trials fail this often in a row stops: something is broken
 
 LEARNING_RATE = {"distribution": "log_uniform", "low": 1e-5, "high": 1e-2}  # 3 decades around 2e-4..1e-3
@@ -385,7 +386,7 @@ def run_trial(config: dict, spec: dict, study, trial, threads: int, stop: StopSi
             interrupted(study, trial, attempt, returns, stop.name)
         if time.time() - beat > HEARTBEAT_S:
             trial.set_user_attr("heartbeat", beat := time.time())
-        time.sleep(0.5)
+        time.sleep(POLL_S)
     state = attempt.finish(attempt.proc.returncode)
     returns = read_returns(run_dir / "eval.csv")
     trial.set_user_attr("steps", returns[-1][0] if returns else 0)

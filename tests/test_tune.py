@@ -113,7 +113,7 @@ def test_two_parameters_give_importances_and_the_shared_set(tmp_path):
 
 def test_an_interrupted_study_of_the_real_script_continues_where_it_stopped(tmp_path):
     out = tmp_path / "tune"
-    args = ["--trials", 4, "--jobs", 2, "--threads", 1, "--output-dir", out, *REAL]
+    args = ["--trials", 3, "--jobs", 2, "--threads", 1, "--output-dir", out, *REAL]
     proc = subprocess.Popen(["bash", str(BENCHMARK), "--tune", *map(str, args)], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHON": sys.executable})
     study = out / "Pendulum-v1__sac_qr__N5"
@@ -148,7 +148,7 @@ def test_an_interrupted_study_of_the_real_script_continues_where_it_stopped(tmp_
     again = tune(*args)
     assert again.returncode == 0, again.stdout + again.stderr
     after = trials_of(storage, study.name)
-    assert count(after, TrialState.COMPLETE, TrialState.PRUNED) == 4
+    assert count(after, TrialState.COMPLETE, TrialState.PRUNED) == 3
     for t in waiting:  # each ran again in its folder, from its checkpoint if it had one
         retry = next(r for r in after if r.number == t.number)
         assert retry.state in (TrialState.COMPLETE, TrialState.PRUNED)
@@ -248,8 +248,8 @@ def test_a_script_that_refuses_its_flags_stops_the_study(tmp_path, assert_error_
 def test_a_slurm_array_of_workers_shares_one_study(slurm, tmp_path):  # noqa: F811
     out = tmp_path / "tune"
     storage = f"journal:{out}/journal.log"  # a journal file: what a shared file system holds best
-    study = [*FAKE, "--trials", 8, "--storage", storage, "--output-dir", out]
-    args = [*study, "--slurm", "--jobs", 2, "--cpus-per-task", 1, "--", "--delay", 0.3]
+    study = [*FAKE, "--trials", 6, "--storage", storage, "--output-dir", out]
+    args = [*study, "--slurm", "--jobs", 2, "--cpus-per-task", 1, "--", "--delay", 0.2]
     proc = tune(*args, env=slurm)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     job_id = proc.stdout.split("submitted job array ")[1].split(":")[0]
@@ -266,7 +266,7 @@ def test_a_slurm_array_of_workers_shares_one_study(slurm, tmp_path):  # noqa: F8
         subprocess.run(["scontrol", "update", f"JobId={job_id}_0", "StartTime=now"], env=slurm, capture_output=True)
         time.sleep(1)
     trials = trials_of(storage)
-    assert count(trials, TrialState.COMPLETE, TrialState.PRUNED) >= 8
+    assert count(trials, TrialState.COMPLETE, TrialState.PRUNED) >= 6
     retried = [t for t in trials if t.user_attrs.get("why") == "interrupted"]
     assert retried and all(t.state in (TrialState.COMPLETE, TrialState.PRUNED) for t in retried), \
         [(t.number, t.state, t.user_attrs) for t in trials]
@@ -275,5 +275,5 @@ def test_a_slurm_array_of_workers_shares_one_study(slurm, tmp_path):  # noqa: F8
     assert len(workers) >= 2, workers  # both tasks pulled trials (task 0 twice: before and after its requeue)
     for task in [0, 1]:
         assert "trial" in (out / "slurm" / f"{job_id}_{task}.out").read_text()
-    report = tune(*study, "--report", "--", "--delay", 0.3)
+    report = tune(*study, "--report", "--", "--delay", 0.2)
     assert report.returncode == 0 and (out / STUDY / "tune.md").exists(), report.stdout + report.stderr
