@@ -492,12 +492,17 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
+def split_extra(argv: list) -> tuple:
+    """(the flags before a lone `--`, the flags after it: for every script, unchanged)."""
+    if "--" not in argv:
+        return argv, []
+    i = argv.index("--")
+    return argv[:i], argv[i + 1:]
+
+
 def parse_args(argv):
     """The sweep's flags; everything after a lone `--` goes to every script unchanged."""
-    extra = []
-    if "--" in argv:
-        i = argv.index("--")
-        argv, extra = argv[:i], argv[i + 1:]
+    argv, extra = split_extra(argv)
     p = argparse.ArgumentParser(
         prog="benchmark.sh", formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Seed sweeps of the algos/ scripts (defaults: the paper's sweep, 600 runs), on this "

@@ -500,10 +500,8 @@ def submit_slurm(args, config: dict, config_path: Path) -> int:
 
 
 def parse_args(argv):
-    extra = []
-    if "--" in argv:
-        i = argv.index("--")
-        argv, extra = argv[:i], argv[i + 1:]
+    """The tuner's flags; everything after a lone `--` goes to every trial's script unchanged."""
+    argv, extra = sweep.split_extra(argv)
     p = argparse.ArgumentParser(
         prog="benchmark.sh --tune", formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Optuna studies, one per (environment, algorithm, N), as the paper tuned: --trials sets each "
