@@ -23,7 +23,8 @@ How a trial runs (the same locally and on SLURM):
 - a pruned trial's process is stopped and its folder gets pruned.json; a failed one's failed.json;
 - an interrupted trial (Ctrl-C, scancel, a SLURM requeue or preemption) is failed and queued again
   with the same parameters and folder: it resumes from its checkpoint; a killed worker's trial (no
-  heartbeat for STALE_S seconds) likewise, by the next worker that looks;
+  heartbeat for --stale-after seconds, 300) likewise, by the next worker that looks; if that
+  worker's script still runs, the retry waits for it to end, and takes its result if it finished;
 - running the same command again continues every study: finished and pruned trials are kept,
   queued ones run first, and it stops when each study has --trials finished or pruned trials;
 - --jobs K workers on a machine with several GPUs: worker i runs its trials on GPU i mod their number
@@ -59,7 +60,7 @@ PRUNE_AFTER = 1 / 3  # the median pruner from a third of the steps on
 STARTUP_TRIALS = 5  # optuna's default: the pruner waits for 5 finished trials to take a median of
 SCORE_EVALS = 5  # a trial's score: the mean of its last 5 evaluations, the sweep's rliable score
 TRIAL_SEED = 1  # every trial the same seed: trials differ by their parameters alone
-HEARTBEAT_S = 30  # a running trial's worker writes its time this often ...
+HEARTBEAT_S = 30  # a running trial's worker writes its time this often (or 4 times per STALE_S) ...
 STALE_S = 300  # ... and a trial whose heartbeat is older than this lost its worker: retried
 POLL_S = 0.2  # how often a worker reads its trial's eval.csv (a small file: cheap)
 FAILURES_IN_A_ROW = 3  # a worker whose trials fail this often in a row stops: something is broken
@@ -284,19 +285,19 @@ def folder_of(trial) -> str:
     return trial.user_attrs.get("folder") or f"trial_{trial.number:04d}"
 
 
-def retry_stale(study):
-    """Fail and queue again every running trial whose worker stopped beating (killed, node lost);
-    only the worker that manages to fail it queues it."""
+def retry_stale(study, stale_s: float = STALE_S):
+    """Fail and queue again every running trial whose worker stopped beating for `stale_s` seconds
+    (killed, node lost); only the worker that manages to fail it queues it."""
     from optuna.trial import TrialState
     for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         beat = trial.user_attrs.get("heartbeat") or trial.datetime_start.timestamp()
-        if time.time() - beat > STALE_S:
+        if time.time() - beat > stale_s:
             try:
                 study._storage.set_trial_state_values(trial._trial_id, TrialState.FAIL)
             except Exception:
                 continue  # another worker got there first, or it just finished
             requeue(study, trial, "its worker stopped")
-            print(f"{study.study_name} trial {trial.number}: no heartbeat for {STALE_S} s, queued again", flush=True)
+            print(f"{study.study_name} trial {trial.number}: no heartbeat for {stale_s:g} s, queued again", flush=True)
 
 
 def budget_left(study, trials: int) -> bool:
@@ -345,11 +346,15 @@ def run_trial(config: dict, spec: dict, study, trial, threads: int, stop: StopSi
     run_dir = settings.run_dir(run)
     label = f"{spec['name']} trial {trial.number} ({' '.join(f'{k}={v:.3g}' if isinstance(v, float) else f'{k}={v}' for k, v in params.items())})"
     lock_fd = lock_run(run_dir)
-    if lock_fd is None:
-        trial.set_user_attr("note", "its folder is held by another process")
-        study.tell(trial, state=TrialState.FAIL)
-        print(f"{label}: FAILED, {run_dir} is held by another process", flush=True)
-        return "failed"
+    while lock_fd is None:  # the script of a killed worker still runs in it: wait until it ends
+        if stop.name:
+            interrupted(study, trial, time.time(), [], stop.name)
+        time.sleep(2)
+        trial.set_user_attr("heartbeat", time.time())
+        lock_fd = lock_run(run_dir)
+    if (run_dir / "summary.json").exists():  # that script finished the run: nothing to redo
+        os.close(lock_fd)
+        return finished(study, trial, time.time(), read_returns(run_dir / "eval.csv"), label)
     (run_dir / "pruned.json").unlink(missing_ok=True)
     attempt = Attempt(run, settings, threads, lock_fd)
     print(f"{label}: {'resumed' if 'retry_of' in trial.user_attrs else 'started'} in {run_dir}", flush=True)
@@ -365,7 +370,7 @@ def run_trial(config: dict, spec: dict, study, trial, threads: int, stop: StopSi
             if not ended and attempt.proc.poll() is None and trial.should_prune():
                 attempt.stop()
                 if (run_dir / "summary.json").exists():  # it finished meanwhile: a complete trial
-                    return finished(study, trial, attempt, read_returns(run_dir / "eval.csv"), label)
+                    return finished(study, trial, attempt.start, read_returns(run_dir / "eval.csv"), label)
                 with open(run_dir / "pruned.json", "w") as f:
                     json.dump({"step": step, "score": score(returns[:i + 1]), "trial": trial.number,
                                "time": time.strftime("%Y-%m-%d %H:%M:%S")}, f, indent=1)
@@ -381,10 +386,10 @@ def run_trial(config: dict, spec: dict, study, trial, threads: int, stop: StopSi
         if stop.name:
             attempt.stop()
             if (run_dir / "summary.json").exists():  # it had finished: keep it
-                finished(study, trial, attempt, read_returns(run_dir / "eval.csv"), label)
+                finished(study, trial, attempt.start, read_returns(run_dir / "eval.csv"), label)
                 raise Interrupted(stop.name)
-            interrupted(study, trial, attempt, returns, stop.name)
-        if time.time() - beat > HEARTBEAT_S:
+            interrupted(study, trial, attempt.start, returns, stop.name)
+        if time.time() - beat > min(HEARTBEAT_S, config["stale_after"] / 4):
             trial.set_user_attr("heartbeat", beat := time.time())
         time.sleep(POLL_S)
     state = attempt.finish(attempt.proc.returncode)
@@ -392,9 +397,9 @@ def run_trial(config: dict, spec: dict, study, trial, threads: int, stop: StopSi
     trial.set_user_attr("steps", returns[-1][0] if returns else 0)
     trial.set_user_attr("wall_s", time.time() - attempt.start)
     if state == "interrupted":  # Ctrl-C reached the script itself
-        interrupted(study, trial, attempt, returns, "an interruption of its script")
+        interrupted(study, trial, attempt.start, returns, "an interruption of its script")
     if state == "finished" and returns and math.isfinite(score(returns)):
-        return finished(study, trial, attempt, returns, label)
+        return finished(study, trial, attempt.start, returns, label)
     why = attempt.why_failed() if state == "failed" else "no finite score"
     trial.set_user_attr("note", why)
     study.tell(trial, state=TrialState.FAIL)
@@ -404,21 +409,21 @@ def run_trial(config: dict, spec: dict, study, trial, threads: int, stop: StopSi
     return "failed"
 
 
-def finished(study, trial, attempt, returns, label: str) -> str:
-    """The trial's run has finished: its score to the study."""
+def finished(study, trial, start: float, returns, label: str) -> str:
+    """The trial's run has finished (its script started at time `start`): its score to the study."""
     trial.set_user_attr("steps", returns[-1][0])
-    trial.set_user_attr("wall_s", time.time() - attempt.start)
+    trial.set_user_attr("wall_s", time.time() - start)
     study.tell(trial, score(returns))
     print(f"{label}: complete, score {score(returns):.1f} at step {returns[-1][0]} "
-          f"({time.time() - attempt.start:.0f} s)", flush=True)
+          f"({time.time() - start:.0f} s)", flush=True)
     return "complete"
 
 
-def interrupted(study, trial, attempt, returns, why: str):
+def interrupted(study, trial, start: float, returns, why: str):
     """The trial stops unfinished: failed, and queued again to resume from its checkpoint."""
     from optuna.trial import TrialState
     trial.set_user_attr("steps", returns[-1][0] if returns else 0)
-    trial.set_user_attr("wall_s", time.time() - attempt.start)
+    trial.set_user_attr("wall_s", time.time() - start)
     trial.set_user_attr("note", f"interrupted ({why}); queued again")
     study.tell(trial, state=TrialState.FAIL)
     requeue(study, trial, "interrupted")
@@ -433,7 +438,7 @@ def work(config: dict, worker: int, threads: int) -> int:
         study = load(config, spec, worker)
         failures = 0
         while not stop.name:
-            retry_stale(study)
+            retry_stale(study, config["stale_after"])
             if not budget_left(study, config["trials"]):
                 break
             trial = study.ask()
@@ -525,6 +530,8 @@ def parse_args(argv):
     p.add_argument("--storage", help="optuna storage: sqlite:///FILE, postgresql://..., mysql://..., or journal:FILE "
                    "(default: sqlite:///OUTPUT_DIR/tune.db)")
     p.add_argument("--output-dir", default="runs/tune", help="folder of the studies' trials (default: runs/tune)")
+    p.add_argument("--stale-after", type=float, default=STALE_S, metavar="SECONDS",
+                   help="a running trial whose worker has not beaten for this long is queued again (default: 300)")
     p.add_argument("--report", action="store_true", help="write the tables and figures of the studies, run nothing")
     p.add_argument("--python", default=sys.executable, help="interpreter that runs the scripts (default: this one)")
     p.add_argument("--algos-dir", default=str(REPO_ROOT / "algos"), help="folder of the scripts (default: algos/)")
@@ -548,6 +555,8 @@ def make_config(args, extra: list) -> dict:
     for flag in ["trials", "total_timesteps", "eval_freq", "eval_episodes"]:
         if getattr(args, flag) < 1:
             raise UserError(f"--{flag.replace('_', '-')} must be at least 1")
+    if not args.stale_after >= 1:
+        raise UserError("--stale-after must be at least 1 second")
     if args.total_timesteps < args.eval_freq:
         raise UserError(f"--total-timesteps {args.total_timesteps} is below --eval-freq {args.eval_freq}: "
                         "a trial would have no evaluation to score")
@@ -576,6 +585,7 @@ def make_config(args, extra: list) -> dict:
     return {"output_dir": out, "storage": args.storage or f"sqlite:///{out}/tune.db", "trials": args.trials,
             "total_timesteps": args.total_timesteps, "eval_freq": args.eval_freq,
             "eval_episodes": args.eval_episodes, "extra_args": extra, "sampler_seed": args.sampler_seed,
+            "stale_after": args.stale_after,
             "python": os.path.abspath(args.python) if os.sep in args.python else args.python,
             "algos_dir": os.path.abspath(args.algos_dir), "studies": studies}
 

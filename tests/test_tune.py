@@ -183,6 +183,34 @@ def test_a_killed_workers_trial_fails_and_is_queued_again_once(tmp_path):
     assert trials[2].system_attrs["fixed_params"] == trials[0].params
 
 
+def test_a_killed_worker_leaves_a_trial_that_the_next_command_takes_over(tmp_path):
+    # kill -9 the (only) worker in the middle of trial 0: its trial stays "running", and its script, an
+    # orphan, runs on. The next command finds the trial stale, queues it again, waits for the orphan to
+    # end, and takes its result: the run is not redone.
+    out = tmp_path / "tune"
+    args = [*FAKE, "--trials", 2, "--jobs", 1, "--stale-after", 1, "--output-dir", out, "--", "--delay", 0.3]
+    proc = subprocess.Popen(["bash", str(BENCHMARK), "--tune", *map(str, args)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env={**os.environ, "PYTHON": sys.executable})
+    eval_csv = out / STUDY / "trial_0000" / "eval.csv"
+    deadline = time.time() + TIMEOUT_S
+    while not (eval_csv.exists() and len(read_rows(eval_csv)) >= 2):
+        assert time.time() < deadline and proc.poll() is None
+        time.sleep(0.05)
+    proc.kill()
+    proc.wait()
+    time.sleep(1.5)  # its heartbeat is now older than --stale-after
+    again = tune(*args)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert "trial 0: no heartbeat for 1 s, queued again" in again.stdout
+    trials = trials_of(f"sqlite:///{out}/tune.db")
+    assert trials[0].state == TrialState.FAIL
+    retry = next(t for t in trials if t.user_attrs.get("retry_of") == 0)
+    assert retry.state == TrialState.COMPLETE and retry.user_attrs["why"] == "its worker stopped"
+    assert retry.params == trials[0].params and retry.value == pytest.approx(-100 + 1000 * retry.params["learning_rate"])
+    assert (out / STUDY / "trial_0000" / "run.log").read_text().count("start:") == 1  # run once, by the orphan
+    assert count(trials, TrialState.COMPLETE) == 2
+
+
 @pytest.fixture(scope="module")
 def one_trial(tmp_path_factory):
     """The output folder of a study of one finished trial (the tests that use it must leave it as it is)."""
@@ -220,7 +248,8 @@ def test_a_bad_search_space_is_one_error_and_leaves_the_study_untouched(one_tria
     (["--total-timesteps", "50"], "below --eval-freq"),
     (["--", "--learning-rate", "1e-3"], "--learning-rate after -- is set by the tuner (tuned)"),
     (["--", "--seed", "3"], "--seed after -- is set by the tuner (per trial)"),
-], ids=["sqlite-folder", "postgresql", "space-file", "no-evaluation", "tuned-flag", "controlled-flag"])
+    (["--stale-after", "0.5"], "--stale-after must be at least 1 second"),
+], ids=["sqlite-folder", "postgresql", "space-file", "no-evaluation", "tuned-flag", "controlled-flag", "stale"])
 def test_bad_flags_are_one_error(tmp_path, assert_error_exit, args, message):
     proc = tune(*FAKE, "--trials", 1, "--output-dir", tmp_path / "tune", *args)
     assert message in assert_error_exit(proc, code=2)
