@@ -417,6 +417,17 @@ def sbatch_array(args, output_dir: str, n_tasks: int, task: list) -> list:
     return cmd + [str(Path(args.template).resolve()), *task]
 
 
+def submit(cmd: list) -> str:
+    """Run an sbatch command line (sbatch_array's); returns the job id."""
+    try:
+        result = subprocess.run(cmd, capture_output=True, text=True)
+    except FileNotFoundError:
+        raise UserError("sbatch not found: --slurm needs a SLURM cluster's client tools")
+    if result.returncode != 0:
+        raise UserError(f"sbatch failed: {result.stderr.strip()}")
+    return result.stdout.strip().split(";")[0]
+
+
 def sbatch_command(args, settings: Settings, n_tasks: int, manifest: Path) -> list:
     """`sbatch ... TEMPLATE python bench/sweep.py --slurm-task MANIFEST`: task i runs run i."""
     return sbatch_array(args, settings.output_dir, n_tasks,
@@ -433,14 +444,7 @@ def submit_slurm(args, runs: list, settings: Settings) -> int:
     manifest = slurm_dir / f"array-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.json"
     with open(manifest, "w") as f:
         json.dump({"settings": asdict(settings), "runs": [asdict(run) for run in todo]}, f, indent=1)
-    cmd = sbatch_command(args, settings, len(todo), manifest)
-    try:
-        result = subprocess.run(cmd, capture_output=True, text=True)
-    except FileNotFoundError:
-        raise UserError("sbatch not found: --slurm needs a SLURM cluster's client tools")
-    if result.returncode != 0:
-        raise UserError(f"sbatch failed: {result.stderr.strip()}")
-    job_id = result.stdout.strip().split(";")[0]
+    job_id = submit(sbatch_command(args, settings, len(todo), manifest))
     print(f"submitted job array {job_id}: {len(todo)} tasks (task i runs run i of {manifest})\n"
           f"  watch it:  squeue -j {job_id}    task logs: {slurm_dir}/{job_id}_<task>.out, run logs: <run>/run.log\n"
           f"  when it is done:  ./benchmark.sh --plot {settings.output_dir}\n"

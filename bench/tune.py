@@ -9,7 +9,7 @@ median pruner, on this machine or as a SLURM job array of workers.
 The protocol (defaults the paper's): a study for each of the six distributional scripts at N = 7, 51
 and 100 on HumanoidBulletEnv-v0; --trials 105 hyperparameter sets per study, each trained for up
 to --total-timesteps 500000 steps, evaluated every --eval-freq steps; optuna's median pruner, which
-may stop a trial from a third of its steps on, once 5 trials have finished; optuna's TPE sampler,
+may stop a trial from a third of its steps on, once 5 trials have completed; optuna's TPE sampler,
 seeded. The search space is what the paper adapted, the learning rate (and FQF's fraction-proposal
 learning rate), log-uniform; --search-space FILE widens it.
 
@@ -490,13 +490,7 @@ def submit_slurm(args, config: dict, config_path: Path) -> int:
     cmd = sweep.sbatch_array(args, config["output_dir"], args.jobs or 1,
                              [config["python"], str(Path(__file__).resolve()), "--worker", str(config_path)])
     (Path(config["output_dir"]) / "slurm").mkdir(parents=True, exist_ok=True)
-    try:
-        result = subprocess.run(cmd, capture_output=True, text=True)
-    except FileNotFoundError:
-        raise UserError("sbatch not found: --slurm needs a SLURM cluster's client tools")
-    if result.returncode != 0:
-        raise UserError(f"sbatch failed: {result.stderr.strip()}")
-    job_id = result.stdout.strip().split(";")[0]
+    job_id = sweep.submit(cmd)
     print(f"submitted job array {job_id}: {args.jobs or 1} worker(s), pulling trials from {config['storage']}\n"
           f"  watch it:  squeue -j {job_id}    worker logs: {config['output_dir']}/slurm/{job_id}_<task>.out\n"
           f"  when it is done:  the same command with --report (tables and figures)\n"

@@ -13,6 +13,7 @@ import importlib.util
 import os
 import subprocess
 import sys
+import types
 from pathlib import Path
 
 import pytest
@@ -150,6 +151,26 @@ def load_bench(name: str):
     sys.modules[spec.name] = module
     spec.loader.exec_module(module)
     return module
+
+
+class Built(Exception):
+    """What fake_sb3's stand-in algorithm raises when it is built: its keyword arguments."""
+
+
+def fake_sb3(monkeypatch, algo: str):
+    """stable_baselines3 stand-ins in sys.modules (it need not be installed): building
+    stable_baselines3.<algo>(policy, env, **kwargs) raises Built(kwargs)."""
+    class FakeAlgo:
+        def __init__(self, policy, env, **kwargs):
+            raise Built(kwargs)
+
+    sb3 = types.ModuleType("stable_baselines3")
+    setattr(sb3, algo, FakeAlgo)
+    callbacks = types.ModuleType("stable_baselines3.common.callbacks")
+    callbacks.BaseCallback = object
+    for name, module in [("stable_baselines3", sb3), ("stable_baselines3.common", types.ModuleType("c")),
+                         ("stable_baselines3.common.callbacks", callbacks)]:
+        monkeypatch.setitem(sys.modules, name, module)
 
 
 @pytest.fixture(scope="session")

@@ -554,6 +554,16 @@ def squeue(job_id, env) -> list:
     return proc.stdout.split("\n")[:-1] if proc.returncode == 0 else []
 
 
+def requeue_task_0_and_wait(job_id, env, deadline):
+    """Requeue task 0 of the array, as a preemption would, and wait until the whole array has ended."""
+    subprocess.run(["scontrol", "requeue", f"{job_id}_0"], env=env, check=True, capture_output=True)
+    while squeue(job_id, env):
+        assert time.time() < deadline, f"the array did not finish: {squeue(job_id, env)}"
+        # a requeued task waits ~2 minutes before it may start again; let it start now
+        subprocess.run(["scontrol", "update", f"JobId={job_id}_0", "StartTime=now"], env=env, capture_output=True)
+        time.sleep(1)
+
+
 def test_slurm_array_runs_the_sweep_and_requeued_tasks_resume(slurm, tmp_path):
     out, steps = tmp_path / "sweep", 400
     names = [run_name(ENV, "td3_qr", 7, s) for s in [1, 2]]
@@ -568,12 +578,7 @@ def test_slurm_array_runs_the_sweep_and_requeued_tasks_resume(slurm, tmp_path):
     while not (out / names[0] / "checkpoint.pt").exists():
         assert time.time() < deadline and not (out / names[0] / "summary.json").exists(), "task 0 never checkpointed"
         time.sleep(0.05)
-    subprocess.run(["scontrol", "requeue", f"{job_id}_0"], env=slurm, check=True, capture_output=True)
-    while squeue(job_id, slurm):
-        assert time.time() < deadline, f"the array did not finish: {squeue(job_id, slurm)}"
-        # a requeued task waits ~2 minutes before it may start again; let it start now
-        subprocess.run(["scontrol", "update", f"JobId={job_id}_0", "StartTime=now"], env=slurm, capture_output=True)
-        time.sleep(1)
+    requeue_task_0_and_wait(job_id, slurm, deadline)
 
     for task, name in enumerate(names):
         assert_complete(out / name, steps=steps)

@@ -6,11 +6,10 @@ import math
 import os
 import subprocess
 import sys
-import types
 
 import pytest
 
-from tests.conftest import REPO_ROOT, load_bench
+from tests.conftest import REPO_ROOT, Built, fake_sb3, load_bench
 
 GPU_CHECK = REPO_ROOT / "bench" / "gpu_check.py"
 
@@ -143,19 +142,7 @@ def test_speed_turns_calibration_off_and_marks_a_run_that_fell_back(monkeypatch)
 def test_speed_peers_on_a_mujoco_task_need_no_pybullet(monkeypatch):
     speed = load_bench("speed")
 
-    class Built(Exception):
-        pass
-
-    class FakeAlgo:
-        def __init__(self, policy, env, **kwargs):
-            raise Built(kwargs)
-
-    sb3 = types.ModuleType("stable_baselines3")
-    sb3.SAC = FakeAlgo
-    callbacks = types.ModuleType("stable_baselines3.common.callbacks")
-    callbacks.BaseCallback = object
-    for name, module in [("stable_baselines3", sb3), ("stable_baselines3.common", types.ModuleType("c")),
-                         ("stable_baselines3.common.callbacks", callbacks), ("pybullet_envs_gymnasium", None)]:
-        monkeypatch.setitem(sys.modules, name, module)  # None: importing pybullet_envs_gymnasium raises
+    fake_sb3(monkeypatch, "SAC")
+    monkeypatch.setitem(sys.modules, "pybullet_envs_gymnasium", None)  # None: importing it raises
     with pytest.raises(Built):
         speed.time_peer("sb3_sac", "Pendulum-v1", 0, 100, 100, 100, "cpu")

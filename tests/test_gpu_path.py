@@ -17,7 +17,7 @@ import types
 import pytest
 import torch
 
-from tests.conftest import REPO_ROOT, interrupted_run, load_algo, load_bench, read_rows, save_as_from_cuda, tensors, tiny_for
+from tests.conftest import REPO_ROOT, Built, fake_sb3, interrupted_run, load_algo, load_bench, read_rows, save_as_from_cuda, tensors, tiny_for
 
 needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(),
                                 reason="needs a CUDA GPU: torch.cuda.is_available() is False here")
@@ -129,21 +129,7 @@ def test_speed_times_the_peers_on_the_scripts_device(monkeypatch):
     assert speed.scripts_device(["--no-cuda"]) == "cpu"
     assert speed.scripts_device(["--no-cuda", "--hidden-dim", "64", "--cuda"]) == default
 
-    # time_peer hands SB3 the device (stable-baselines3 need not be installed: stand-ins)
-    class Built(Exception):
-        pass
-
-    class FakeAlgo:
-        def __init__(self, policy, env, **kwargs):
-            raise Built(kwargs)
-
-    sb3 = types.ModuleType("stable_baselines3")
-    sb3.TD3 = FakeAlgo
-    callbacks = types.ModuleType("stable_baselines3.common.callbacks")
-    callbacks.BaseCallback = object
-    for name, module in [("stable_baselines3", sb3), ("stable_baselines3.common", types.ModuleType("c")),
-                         ("stable_baselines3.common.callbacks", callbacks)]:
-        monkeypatch.setitem(sys.modules, name, module)
+    fake_sb3(monkeypatch, "TD3")  # time_peer hands SB3 the device (stand-ins: SB3 need not be installed)
     for device in ["cpu", "cuda"]:
         with pytest.raises(Built) as built:
             speed.time_peer("sb3_td3", "Pendulum-v1", 0, 100, 100, 100, device)

@@ -19,7 +19,8 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import load_bench
-from tests.test_benchmark import BENCHMARK, TIMEOUT_S, benchmark, read_csv_rows as read_rows, slurm, squeue  # noqa: F401 (slurm: a fixture)
+from tests.test_benchmark import (BENCHMARK, TIMEOUT_S, benchmark, read_csv_rows as read_rows,  # noqa: F401
+                                  requeue_task_0_and_wait, slurm)  # slurm: a fixture
 
 optuna = pytest.importorskip("optuna")
 from optuna.trial import TrialState  # noqa: E402
@@ -288,12 +289,7 @@ def test_a_slurm_array_of_workers_shares_one_study(slurm, tmp_path):  # noqa: F8
     while not (log0.exists() and log0.read_text().count("started in") >= 2):
         assert time.time() < deadline, "task 0 never started its second trial"
         time.sleep(0.1)
-    subprocess.run(["scontrol", "requeue", f"{job_id}_0"], env=slurm, check=True, capture_output=True)
-    while squeue(job_id, slurm):
-        assert time.time() < deadline, f"the array did not finish: {squeue(job_id, slurm)}"
-        # a requeued task waits ~2 minutes before it may start again; let it start now
-        subprocess.run(["scontrol", "update", f"JobId={job_id}_0", "StartTime=now"], env=slurm, capture_output=True)
-        time.sleep(1)
+    requeue_task_0_and_wait(job_id, slurm, deadline)
     trials = trials_of(storage)
     assert count(trials, TrialState.COMPLETE, TrialState.PRUNED) >= 6
     retried = [t for t in trials if t.user_attrs.get("why") == "interrupted"]
