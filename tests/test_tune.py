@@ -123,9 +123,10 @@ def test_an_interrupted_study_of_the_real_script_continues_where_it_stopped(tmp_
     storage = f"sqlite:///{out}/tune.db"
 
     def complete_and_checkpointed():
+        # trials 0 and 1 run side by side and end close together: interrupt once both have completed
+        # and trial 2 has its first checkpoint, far from its end, so that no trial finishes meanwhile
         trials = trials_of(storage, study.name) if (out / "tune.json").exists() else []
-        return count(trials, TrialState.COMPLETE) and [p for p in study.glob("*/checkpoint.pt")
-                                                       if not (p.parent / "summary.json").exists()]
+        return count(trials, TrialState.COMPLETE) >= 2 and (study / "trial_0002" / "checkpoint.pt").exists()
 
     while not complete_and_checkpointed():
         assert time.time() < deadline and proc.poll() is None, proc.stdout.read() if proc.poll() is not None else ""
