@@ -20,6 +20,8 @@ Choices the paper leaves open, and ours (one line of why each):
   (one fixed batch): 1.0x, 1.4x, 1.5x exact per-row IQN's at N = 7, 51, 100, against 74-79x for one
   set shared by the batch; one (C, B, E) x (C, E, P) matmul per pass (docs/results/fraction-sampling.md).
   `per-row` (IQN exactly, 5.8x sac_qr's time at N = 51) and `shared` stay for comparison.
+- `--fraction-sampling fixed`: QR's (2i + 1) / (2N) in the prediction, the target and the actor: the
+  implicit network without sampled fractions, to tell its share of the gap to sac_qr from theirs.
 - Both critics see the same fractions in each row: their atoms are compared like for like.
 - Sampled fractions are clamped into [eps, 1 - eps] (eps = 2^-23): torch.rand can return exactly 0.
 - Merge: psi(s, a) (the second hidden layer, width E) times phi(tau), right before the linear output
@@ -66,9 +68,10 @@ class Args(RunArgs):
     """number N' of fresh fractions the target critic is evaluated at (0: same as --n-quantiles)"""
     n_policy_quantiles: int = 0
     """number K of fresh fractions the actor's Q is the mean over (0: same as --n-quantiles)"""
-    fraction_sampling: Literal["pool", "per-row", "shared"] = "pool"
+    fraction_sampling: Literal["pool", "per-row", "shared", "fixed"] = "pool"
     """how rows get their fractions: pool (each row its own N of a fresh stratified pool), per-row
-    (each row N of its own, IQN exactly, costly), shared (one set for the whole batch)"""
+    (each row N of its own, IQN exactly, costly), shared (one set for the whole batch), fixed (QR's
+    (2i + 1) / (2N) in the prediction, the target and the actor: the implicit network without sampling)"""
     fraction_pool: int = 128
     """size P of the stratified pool of --fraction-sampling pool"""
     tau_sampling: str = "uniform"
@@ -113,6 +116,9 @@ def check_args(args: Args):
     checks.check_discount(args)
     parse_tau_sampling(args.tau_sampling)
     parse_tau_sampling(args.tau_sampling_target, "--tau-sampling-target")
+    if args.fraction_sampling == "fixed" and (args.tau_sampling, args.tau_sampling_target) != ("uniform", "uniform"):
+        raise checks.UserError("--fraction-sampling fixed takes no --tau-sampling or --tau-sampling-target: "
+                               "its fractions are (2i + 1) / (2N)")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -141,6 +147,12 @@ def stratified_pool(pool_size: int, device=None) -> torch.Tensor:
     return (torch.arange(pool_size, device=device) + sample_fractions(pool_size, device)) / pool_size
 
 
+def fixed_fractions(n_quantiles: int, device=None) -> torch.Tensor:
+    """The QR-DQN fractions tau_hat_i = (2i + 1) / (2N), i = 0..N-1: shape (N,) (--fraction-sampling fixed)."""
+    i = torch.arange(n_quantiles, device=device, dtype=torch.float32)
+    return (2 * i + 1) / (2 * n_quantiles)
+
+
 def draw_fractions(scheme: str, rows: int, n: int, pool_size: int, device=None, sampler=None):
     """The fractions of one critic pass over a batch of `rows`, as (taus, index) for the critic:
 
@@ -148,10 +160,13 @@ def draw_fractions(scheme: str, rows: int, n: int, pool_size: int, device=None, 
                  row b is at taus[index[b]], n fractions of its own, each U(0, 1)
         per-row  taus (rows, n) iid U(0, 1), index None: IQN exactly (rows x n embeddings)
         shared   taus (n,) iid U(0, 1), index None: one set for every row
+        fixed    taus (n,) = (2i + 1) / (2n), index None: QR's fractions, the same in every pass
 
     With a sampler (--tau-sampling other than uniform) its draws replace the U(0, 1) ones: the pool
     is then P iid draws. Every critic of the pass uses the same fractions (compared like for like).
     """
+    if scheme == "fixed":
+        return fixed_fractions(n, device), None
     if scheme == "pool":
         taus = stratified_pool(pool_size, device) if sampler is None else sampler((pool_size,))
         return taus, torch.randint(pool_size, (rows, n), device=device)

@@ -239,7 +239,8 @@ def test_equal_weights_are_the_default_loss(name):
 
 @pytest.mark.parametrize("name,flags", [
     ("td3_iqn", dict(fraction_sampling="per-row")), ("sac_iqn", dict(fraction_sampling="shared")),
-    ("sac_iqn", dict(fraction_sampling="pool", fraction_pool=16)),
+    ("sac_iqn", dict(fraction_sampling="pool", fraction_pool=16)), ("sac_iqn", dict(fraction_sampling="fixed")),
+    ("td3_iqn", dict(fraction_sampling="fixed")),
     ("td3_fqf", dict(target_atom_weights="width")), ("sac_fqf", dict(target_atom_weights="width")),
 ])
 def test_flags_parse_run_and_are_recorded(name, flags, tmp_path):
@@ -267,3 +268,53 @@ def test_unknown_choice_is_refused(name, flag, value, capsys):
         tyro.cli(load_algo(name).Args, args=["--env", "Pendulum-v1", flag, value])
     assert exit_.value.code == 2
     assert value in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------------
+# --fraction-sampling fixed: the implicit network at QR's fractions (issue 30's first rung)
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", IQN_NAMES)
+def test_fixed_fractions_are_sac_qrs_bit_for_bit(name):
+    """`fixed` gives sac_qr's (2i + 1) / (2N), bit for bit, at every draw, and draws no random number."""
+    m, qr = load_algo(name), load_algo("sac_qr")
+    for n in (1, 7, 25, 100):
+        state = torch.get_rng_state()
+        taus, index = m.draw_fractions("fixed", 16, n, 128)
+        assert index is None and torch.equal(torch.get_rng_state(), state)
+        assert taus.dtype == torch.float32 and torch.equal(taus, qr.fixed_fractions(n))
+    assert torch.equal(m.draw_fractions("fixed", 16, 7, 128)[0], torch.tensor([1, 3, 5, 7, 9, 11, 13]) / 14)
+
+
+@pytest.mark.parametrize("name", IQN_NAMES)
+def test_fixed_fractions_in_prediction_target_and_actor(name, tmp_path, monkeypatch):
+    """In a run with `fixed`, every pass (prediction N, target N', actor K) is at QR's fractions."""
+    m, qr = load_algo(name), load_algo("sac_qr")
+    calls, draw = [], m.draw_fractions
+
+    def recording(scheme, rows, n, pool_size, device=None, sampler=None):
+        taus, index = draw(scheme, rows, n, pool_size, device, sampler)
+        calls.append((scheme, n, sampler, index, taus))
+        return taus, index
+
+    monkeypatch.setattr(m, "draw_fractions", recording)
+    steps, starts = 60, 50
+    train_in_process(m, dict(tiny_for(name), env="Pendulum-v1", total_timesteps=steps, learning_starts=starts,
+                             eval_freq=steps, n_quantiles=5, n_target_quantiles=3, n_policy_quantiles=4,
+                             fraction_sampling="fixed", compile=False, output_dir=str(tmp_path), run_name="run"))
+    assert {n for _, n, *_ in calls} == {5, 3, 4}  # prediction, target, actor
+    assert len(calls) >= 2 * (steps - starts)
+    for scheme, n, sampler, index, taus in calls:
+        assert scheme == "fixed" and sampler is None and index is None
+        assert torch.equal(taus, qr.fixed_fractions(n))
+
+
+@pytest.mark.parametrize("name", IQN_NAMES)
+def test_fixed_fractions_refuse_a_forced_distribution(name):
+    from utils.checks import UserError
+
+    m = load_algo(name)
+    for flags in (dict(tau_sampling="beta:2,2"), dict(tau_sampling_target="clustered:3")):
+        with pytest.raises(UserError, match="--fraction-sampling fixed"):
+            m.check_args(m.Args(env="Pendulum-v1", fraction_sampling="fixed", **flags))
