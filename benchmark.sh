@@ -11,8 +11,8 @@
 #                                        submit the sweep as one SLURM job array
 #   ./benchmark.sh --plot runs/benchmark figures and tables of a sweep (in runs/benchmark/plots/;
 #                                        several folders: drawn together)
-#   ./benchmark.sh --speed [args]        steps/s of every script (bench/speed.py)
-#   ./benchmark.sh --tune [args]         optuna studies as the paper tuned (bench/tune.py; --tune --help)
+#   ./benchmark.sh --speed [args]        steps/s of every script (bench/speed/speed.py)
+#   ./benchmark.sh --tune [args]         optuna studies as the paper tuned (bench/tuning/tune.py; --tune --help)
 #   ./benchmark.sh --help                every flag
 #
 # Finished runs (with summary.json) are never redone; unfinished ones resume from their checkpoint:
@@ -26,8 +26,8 @@ if [[ -z ${PYTHON:-} ]]; then
 fi
 
 case "${1:-}" in
-    --plot)  shift; exec "$PYTHON" "$here/bench/plot.py" "$@" ;;
-    --speed) shift; exec "$PYTHON" "$here/bench/speed.py" "$@" ;;
-    --tune)  shift; exec "$PYTHON" "$here/bench/tune.py" "$@" ;;
-    *)       exec "$PYTHON" "$here/bench/sweep.py" "$@" ;;
+    --plot)  shift; exec "$PYTHON" "$here/bench/plots/plot.py" "$@" ;;
+    --speed) shift; exec "$PYTHON" "$here/bench/speed/speed.py" "$@" ;;
+    --tune)  shift; exec "$PYTHON" "$here/bench/tuning/tune.py" "$@" ;;
+    *)       exec "$PYTHON" "$here/bench/sweep/sweep.py" "$@" ;;
 esac

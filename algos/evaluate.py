@@ -46,7 +46,7 @@ from pathlib import Path
 
 ALGOS_DIR = Path(__file__).resolve().parent
 if str(ALGOS_DIR) not in sys.path:  # tasks/ and utils/, and the scripts' own imports of them, however
-    sys.path.insert(0, str(ALGOS_DIR))  # this file is loaded (bench/risk_choice.py loads it by path)
+    sys.path.insert(0, str(ALGOS_DIR))  # this file is loaded (bench/experiments/risk_choice.py loads it by path)
 
 from tasks.stochastic import NOISE_FLAGS  # noqa: E402
 

@@ -145,12 +145,10 @@ def run_evaluate():
 
 
 def load_bench(name: str):
-    """Import bench/<name>.py by path (its dataclasses look the module up in sys.modules)."""
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", REPO_ROOT / "bench" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    """bench.<name> (e.g. "plots.plot"), imported as its package imports it, the project root on sys.path."""
+    if str(REPO_ROOT) not in sys.path:
+        sys.path.insert(0, str(REPO_ROOT))
+    return importlib.import_module(f"bench.{name}")
 
 
 class Built(Exception):

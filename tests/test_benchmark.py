@@ -152,7 +152,7 @@ def test_slurm_dry_run_prints_the_array(tmp_path):
     sbatch, *cmds = proc.stdout.splitlines()
     assert sbatch.startswith("# sbatch ")
     for option in ["--array=0-9%3", "--partition=gpu", "--time=24:00:00", "--cpus-per-task=4", "--gpus=1",
-                   "--account=rl", str(REPO_ROOT / "bench" / "slurm_job.sh"), "--slurm-task"]:
+                   "--account=rl", str(REPO_ROOT / "bench" / "sweep" / "slurm_job.sh"), "--slurm-task"]:
         assert option in sbatch.split(), option
     assert len(cmds) == 10 and all(flag(c.split(), "--threads") == "4" for c in cmds)  # 2 x 2 x 2, sac once a seed
 
@@ -179,8 +179,8 @@ def test_user_errors(tmp_path, assert_error_exit):
 
 @pytest.fixture(scope="module")
 def sweep_module():
-    """bench/sweep.py, imported (its Run, Settings, EXPECTED_VALUE)."""
-    return load_bench("sweep")
+    """bench/sweep/sweep.py, imported (its Run, Settings, EXPECTED_VALUE)."""
+    return load_bench("sweep.sweep")
 
 
 def test_baselines_run_once_per_env_and_seed(tmp_path):
@@ -267,7 +267,7 @@ def recording_interpreter(path: Path, record: Path) -> Path:
 
 def test_slurm_manifest_of_a_baseline_runs_it_without_n(tmp_path):
     # --slurm writes the manifest (a stand-in sbatch on PATH answers with a job id), and an array
-    # task (bench/sweep.py --slurm-task, as bench/slurm_job.sh calls it) runs the baseline from it
+    # task (bench/sweep/sweep.py --slurm-task, as bench/sweep/slurm_job.sh calls it) runs the baseline from it
     bin_dir, out, record = tmp_path / "bin", tmp_path / "sweep", tmp_path / "record.txt"
     bin_dir.mkdir()
     (bin_dir / "sbatch").write_text("#!/bin/bash\necho 4242\n")
@@ -281,7 +281,7 @@ def test_slurm_manifest_of_a_baseline_runs_it_without_n(tmp_path):
     runs = json.loads(manifest.read_text())["runs"]
     assert runs == [{"env": ENV, "algo": "sac_qr", "n_quantiles": 7, "seed": 1},
                     {"env": ENV, "algo": "sac", "n_quantiles": None, "seed": 1}]
-    task = subprocess.run([sys.executable, str(REPO_ROOT / "bench" / "sweep.py"), "--slurm-task", str(manifest)],
+    task = subprocess.run([sys.executable, str(REPO_ROOT / "bench" / "sweep" / "sweep.py"), "--slurm-task", str(manifest)],
                           capture_output=True, text=True, timeout=60,
                           env={**os.environ, "SLURM_ARRAY_TASK_ID": "1", "SLURM_CPUS_PER_TASK": "2"})
     name = run_name(ENV, "sac", None, 1)
@@ -600,26 +600,26 @@ def test_slurm_array_runs_the_sweep_and_requeued_tasks_resume(slurm, tmp_path):
 
 @pytest.fixture(scope="module")
 def plot_module():
-    """bench/plot.py, the entry point: main, UserError."""
-    return load_bench("plot")
+    """bench/plots/plot.py, the entry point: main, UserError."""
+    return load_bench("plots.plot")
 
 
 @pytest.fixture(scope="module")
 def plot_runs(plot_module):
-    """bench/plot_runs.py (reading the runs), the module bench/plot.py imports."""
-    return importlib.import_module("plot_runs")
+    """bench/plots/runs.py (reading the runs), the module bench/plots/plot.py imports."""
+    return importlib.import_module("bench.plots.runs")
 
 
 @pytest.fixture(scope="module")
 def plot_stats(plot_module):
-    """bench/plot_stats.py (the statistics, rliable's), the module bench/plot.py imports."""
-    return importlib.import_module("plot_stats")
+    """bench/plots/stats.py (the statistics, rliable's), the module bench/plots/plot.py imports."""
+    return importlib.import_module("bench.plots.stats")
 
 
 @pytest.fixture(scope="module")
 def plot_figures(plot_module):
-    """bench/plot_figures.py (matplotlib), the module bench/plot.py imports."""
-    return importlib.import_module("plot_figures")
+    """bench/plots/figures.py (matplotlib), the module bench/plots/plot.py imports."""
+    return importlib.import_module("bench.plots.figures")
 
 
 def fake_group(plot_runs, env, algo, n, finals, first=0.0, best=None):

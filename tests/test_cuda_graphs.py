@@ -1,6 +1,6 @@
 """--compile on CUDA: each update function captured whole as one CUDA graph (utils.compile's
 CapturedUpdate), computing what eager computes. The CUDA tests skip, saying why, without a GPU;
-bench/gpu_check.py runs them on one."""
+bench/speed/gpu_check.py runs them on one."""
 
 import pytest
 import torch

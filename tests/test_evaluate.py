@@ -116,7 +116,7 @@ def test_bad_episodes(episodes, run_evaluate, assert_error_exit, tiny_runs):
 
 
 def test_loaded_by_path_it_finds_what_the_scripts_import(tmp_path):
-    """bench/risk_choice.py loads algos/evaluate.py by its path, in a process whose sys.path lacks algos/:
+    """bench/experiments/risk_choice.py loads algos/evaluate.py by its path, in a process whose sys.path lacks algos/:
     evaluate.py's own imports (tasks.stochastic) and the scripts' (utils.run, ...) must still resolve."""
     code = ("import importlib.util, sys; spec = importlib.util.spec_from_file_location('evaluate', sys.argv[1]); "
             "m = importlib.util.module_from_spec(spec); spec.loader.exec_module(m); "

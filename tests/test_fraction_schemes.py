@@ -155,10 +155,10 @@ def test_critic_paths_agree(name):
 
 
 def test_gradient_variance_order():
-    """The variance comparison of bench/fraction_variance.py on a small critic: a fixed, roughly
+    """The variance comparison of bench/experiments/fraction_variance.py on a small critic: a fixed, roughly
     calibrated critic and a fixed batch, many draws of the fractions; the variance of the critic
     gradient is about that of exact per-row IQN with the pool, and many times larger when shared."""
-    bench = load_bench("fraction_variance")
+    bench = load_bench("experiments.fraction_variance")
     m = load_algo("sac_iqn")
     critic = bench.fitted_critic(m, hidden=32, embedding=32, fit_steps=150, batch=128, n=8)
     var = {s: bench.gradient_variance(m, critic, s, n=8, draws=80, batch=128, pool_size=256) for s in SCHEMES}

@@ -1,5 +1,5 @@
-"""bench/gpu_check.py, the GPU check, on the CPU: its flag errors, an import that fails stopping it at
-once, the summary of a stage that times out, the smoke line of a fallback, and bench/speed.py's
+"""bench/speed/gpu_check.py, the GPU check, on the CPU: its flag errors, an import that fails stopping it at
+once, the summary of a stage that times out, the smoke line of a fallback, and bench/speed/speed.py's
 parts the check relies on (calibration off, a fallback in its row, no pybullet for a MuJoCo id)."""
 
 import math
@@ -11,7 +11,7 @@ import pytest
 
 from tests.conftest import REPO_ROOT, Built, fake_sb3, load_bench
 
-GPU_CHECK = REPO_ROOT / "bench" / "gpu_check.py"
+GPU_CHECK = REPO_ROOT / "bench" / "speed" / "gpu_check.py"
 
 
 def gpu_check(*argv, pythonpath=(), limits=None, timeout=180):
@@ -64,7 +64,7 @@ def test_a_stage_that_times_out_leaves_its_summary(tmp_path):
     assert any("TIMEOUT after" in line for line in lines if line.lstrip().startswith("resume and RNG")), proc.stdout
     assert lines[-1].startswith("gpu_check: FAILED in ")
     assert (out / "summary.txt").read_text().splitlines() == lines
-    gc = load_bench("gpu_check")
+    gc = load_bench("speed.gpu_check")
     files = [f.name for f in out.iterdir()]
     assert set(files) <= set(gc.OUT_FILES) and len(gc.OUT_FILES) <= 8, files
     assert "killed after 1 s" in (out / "tests.log").read_text()
@@ -97,7 +97,7 @@ RESULT = dict(cuda=True, syncs_per_step=2.04, sps=712.3, warmup_s=40.0, compiled
     ({"captured": ["update_critic"]}, "", "compiled-UNCAPTURED"),
 ], ids=["captured", "fallback-event", "fallback-warning", "uncaptured-event", "uncaptured-silently"])
 def test_a_smoke_line_never_shows_a_fallback_as_compiled(changes, log, label):
-    gc = load_bench("gpu_check")
+    gc = load_bench("speed.gpu_check")
     line, bad = gc.smoke_line("td3_qr", "compiled", dict(RESULT, **changes), log, 0, 50.0, 180)
     assert f" {label}" in line, line
     assert bad == (label != "compiled "), line
@@ -108,7 +108,7 @@ def test_a_smoke_line_never_shows_a_fallback_as_compiled(changes, log, label):
 
 
 def test_speed_rows_are_read_from_bench_speed_output():
-    gc = load_bench("gpu_check")
+    gc = load_bench("speed.gpu_check")
     text = ("td3_qr (compiled) N=25: 712.3 steps/s\nsac_qr (compiled) N=25: 150.0 steps/s (FALLBACK to eager)\n"
             "sac_fqf (eager) N=25: nan steps/s (failed)\nsb3_td3: 99.0 steps/s\n")
     rows = gc.speed_rows(text)
@@ -121,7 +121,7 @@ class FakeProc:
 
 
 def test_speed_turns_calibration_off_and_marks_a_run_that_fell_back(monkeypatch):
-    speed = load_bench("speed")
+    speed = load_bench("speed.speed")
     commands = []
 
     def fake_run(cmd, **kwargs):
@@ -140,7 +140,7 @@ def test_speed_turns_calibration_off_and_marks_a_run_that_fell_back(monkeypatch)
 
 
 def test_speed_peers_on_a_mujoco_task_need_no_pybullet(monkeypatch):
-    speed = load_bench("speed")
+    speed = load_bench("speed.speed")
 
     fake_sb3(monkeypatch, "SAC")
     monkeypatch.setitem(sys.modules, "pybullet_envs_gymnasium", None)  # None: importing it raises

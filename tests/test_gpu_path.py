@@ -57,7 +57,7 @@ def test_a_gpu_checkpoint_resumes_on_the_cpu_from_the_command_line(tmp_path, run
 
 
 # ---------------------------------------------------------------------------------------------
-# Sweeps over several GPUs, and the peers' device in bench/speed.py
+# Sweeps over several GPUs, and the peers' device in bench/speed/speed.py
 # ---------------------------------------------------------------------------------------------
 
 # Stands in for the interpreter of the runs: says which GPUs it was given, and finishes its run.
@@ -99,7 +99,7 @@ def test_local_sweep_spreads_runs_over_gpus(visible, smi_output, extra, expected
     if visible is not None:
         env["CUDA_VISIBLE_DEVICES"] = visible
     out = tmp_path / "sweep"
-    proc = subprocess.run([sys.executable, str(REPO_ROOT / "bench" / "sweep.py"), "--python", str(python),
+    proc = subprocess.run([sys.executable, str(REPO_ROOT / "bench" / "sweep" / "sweep.py"), "--python", str(python),
                            "--algos", "td3_qr", "--envs", "Pendulum-v1", "--n-quantiles", "7", "--seeds", "4",
                            "--jobs", "4", "--total-timesteps", "10", "--output-dir", str(out), *extra],
                           capture_output=True, text=True, env=env, timeout=120)
@@ -112,7 +112,7 @@ def test_local_sweep_spreads_runs_over_gpus(visible, smi_output, extra, expected
 
 
 def test_next_gpu_takes_the_least_busy_then_round_robin():
-    sweep = load_bench("sweep")
+    sweep = load_bench("sweep.sweep")
     gpus = ["0", "1", "2"]
     running = lambda *on: [types.SimpleNamespace(gpu=g) for g in on]  # noqa: E731
     assert sweep.next_gpu(gpus, running(), 0) == 0
@@ -123,7 +123,7 @@ def test_next_gpu_takes_the_least_busy_then_round_robin():
 
 
 def test_speed_times_the_peers_on_the_scripts_device(monkeypatch):
-    speed = load_bench("speed")
+    speed = load_bench("speed.speed")
     default = "cuda" if torch.cuda.is_available() else "cpu"
     assert speed.scripts_device([]) == default
     assert speed.scripts_device(["--no-cuda"]) == "cpu"

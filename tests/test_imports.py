@@ -7,6 +7,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from tests.conftest import REPO_ROOT, SUBPROCESS_TIMEOUT_S
 
 ALGOS_DIR = REPO_ROOT / "algos"
@@ -54,11 +56,8 @@ def test_no_module_imports_a_script():
         assert "spec_from_file_location" not in path.read_text() and "import_module" not in path.read_text(), name
 
 
-def test_the_imports_form_no_cycle():
-    graph = {name: {target for target in imports(name, path) if target in modules() and target != name}
-             for name, path in modules().items()}
-    assert any(graph.values())  # the graph is read: utils.run imports utils.checks, for one
-    assert "utils.checks" in graph["utils.run"]
+def assert_no_cycle(graph: dict):
+    """A depth-first walk of {module: the modules it imports}: an AssertionError naming the first cycle."""
     done, path = set(), []
 
     def visit(node):
@@ -74,6 +73,42 @@ def test_the_imports_form_no_cycle():
 
     for node in sorted(graph):
         visit(node)
+
+
+def test_the_imports_form_no_cycle():
+    graph = {name: {target for target in imports(name, path) if target in modules() and target != name}
+             for name, path in modules().items()}
+    assert any(graph.values())  # the graph is read: utils.run imports utils.checks, for one
+    assert "utils.checks" in graph["utils.run"]
+    assert_no_cycle(graph)
+    # the walk finds one where there is one
+    with pytest.raises(AssertionError, match="import cycle: a -> b -> a"):
+        assert_no_cycle({"a": {"b"}, "b": {"a"}})
+
+
+def bench_modules() -> dict:
+    """{"bench.plots.plot": its path, ..., "bench.plots": plots/__init__.py, ...}: every module of bench/."""
+    found = {}
+    for path in sorted((REPO_ROOT / "bench").rglob("*.py")):
+        parts = path.relative_to(REPO_ROOT).with_suffix("").parts
+        found[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return found
+
+
+def test_bench_imports_its_modules_as_bench_and_forms_no_cycle():
+    """bench/ is laid out by what it does (sweep, tuning, plots, peers, speed, experiments); its modules
+    import each other as bench.<folder>.<module>, never a sibling by its bare name, and in no cycle
+    (the tuner imports its report, the report only what both share)."""
+    found = bench_modules()
+    siblings = {path.stem for path in (REPO_ROOT / "bench").rglob("*.py")} - {"__init__"}
+    graph = {}
+    for name, path in found.items():
+        targets = imports(name, path)
+        assert not {t.split(".")[0] for t in targets} & siblings, (name, targets & siblings)
+        graph[name] = {t for t in targets if t in found and t != name and not found[t].stem == "__init__"}
+    assert "bench.tuning.report" in graph["bench.tuning.tune"] and "bench.tuning.study" in graph["bench.tuning.report"]
+    assert "bench.plots.runs" in graph["bench.plots.stats"]
+    assert_no_cycle(graph)
 
 
 # Imports each module afresh (the packages' modules dropped from sys.modules first) and reports the

@@ -1,5 +1,5 @@
-"""bench/peer_table.py (the baselines against SB3's TD3 and SAC) from fake run folders, and
-bench/sb3_peer.py's run folder where stable-baselines3 is installed (a benchmark-only peer: it
+"""bench/peers/peer_table.py (the baselines against SB3's TD3 and SAC) from fake run folders, and
+bench/peers/sb3_peer.py's run folder where stable-baselines3 is installed (a benchmark-only peer: it
 skips, saying why, where it is not)."""
 
 import csv
@@ -23,7 +23,7 @@ def fake_run(folder, algo, seed, returns):
 
 
 def test_peer_table_scores_and_probability(tmp_path, capsys, monkeypatch):
-    table = load_bench("peer_table")
+    table = load_bench("peers.peer_table")
     for seed in (1, 2, 3):  # ours better than SB3's in every run: P(ours > SB3's) = 1
         fake_run(tmp_path, "sac", seed, [-1000, -300, -200 - seed, -100 - seed])
         fake_run(tmp_path, "sb3_sac", seed, [-1000, -400, -300 - seed, -250 - seed])
@@ -43,7 +43,7 @@ def test_peer_table_scores_and_probability(tmp_path, capsys, monkeypatch):
 
 def test_sb3_peer_writes_the_scripts_run_folder(tmp_path):
     pytest.importorskip("stable_baselines3", reason="stable-baselines3 is a benchmark-only peer, not installed here")
-    proc = subprocess.run([sys.executable, str(REPO_ROOT / "bench" / "sb3_peer.py"), "--algo", "td3",
+    proc = subprocess.run([sys.executable, str(REPO_ROOT / "bench" / "peers" / "sb3_peer.py"), "--algo", "td3",
                            "--total-timesteps", "300", "--learning-starts", "100", "--eval-freq", "150",
                            "--eval-episodes", "1", "--output-dir", str(tmp_path)], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]

@@ -265,10 +265,10 @@ def test_neutral_takes_the_risky_way_and_cvar_the_safe_one(risky_runs, tmp_path)
     neutral = final_risky_share(algo, risky_runs["neutral"])
     cvar = final_risky_share(algo, risky_runs["cvar"])
     assert neutral > 0.6 and cvar < 0.4, (neutral, cvar)
-    # bench/risk_choice.py reads the same choices from the run folders
+    # bench/experiments/risk_choice.py reads the same choices from the run folders
     from tests.conftest import load_bench
 
-    assert load_bench("risk_choice").main([str(risky_runs["root"]), "--out", str(tmp_path)]) == 0
+    assert load_bench("experiments.risk_choice").main([str(risky_runs["root"]), "--out", str(tmp_path)]) == 0
     rows = {row["setting"]: row for row in csv.DictReader(open(tmp_path / "risk_choice.csv"))}
     shares = {setting: float(row["risky_share"]) for setting, row in rows.items()}
     assert shares == {"neutral": pytest.approx(neutral, abs=1e-4), "cvar 0.25": pytest.approx(cvar, abs=1e-4)}

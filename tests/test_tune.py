@@ -1,4 +1,4 @@
-"""Tests of benchmark.sh --tune (bench/tune.py, bench/tune_report.py): optuna studies whose trials are
+"""Tests of benchmark.sh --tune (bench/tuning/tune.py, bench/tuning/report.py): optuna studies whose trials are
 runs of a script.
 
 Where the test is about the tuner's bookkeeping (pruning, retries, SLURM, bad input), the trials are
@@ -41,7 +41,7 @@ def tune(*args, **kwargs) -> subprocess.CompletedProcess:
 
 def trials_of(storage: str, name: str = STUDY) -> list:
     """The trials of a study; storage as --storage takes it (journal:FILE too)."""
-    storage = load_bench("tune").open_storage(storage)
+    storage = load_bench("tuning.tune").open_storage(storage)
     return optuna.load_study(study_name=name, storage=storage).get_trials(deepcopy=False)
 
 
@@ -168,7 +168,7 @@ def test_an_interrupted_study_of_the_real_script_continues_where_it_stopped(tmp_
 
 
 def test_a_killed_workers_trial_fails_and_is_queued_again_once(tmp_path):
-    tune_module = load_bench("tune")
+    tune_module = load_bench("tuning.tune")
     storage = f"sqlite:///{tmp_path}/tune.db"
     study = optuna.create_study(study_name="s", storage=storage, direction="maximize")
     trial = study.ask()

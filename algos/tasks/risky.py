@@ -32,7 +32,7 @@ the distribution well gets the same answer from its own staircase. With the scri
 
 (wang: G(u) = Phi(Phi^-1(u) - eta); power: G(u) = 1 - (1 - u)^(1 + |eta|) for eta < 0, u^(1 + eta) else.)
 The slope is the whole task: a policy's final x, from its deterministic action, says which way it
-took (bench/risk_choice.py reads it from model.pt).
+took (bench/experiments/risk_choice.py reads it from model.pt).
 """
 
 import gymnasium as gym

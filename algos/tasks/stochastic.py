@@ -1,7 +1,7 @@
 """Stochastic tasks: wrappers that add noise to any gymnasium task, each with its own seeded stream.
 
 The four flags of every script (all off by default), in one table that the run folders' names,
-algos/evaluate.py, bench/sweep.py and bench/plot.py all read:
+algos/evaluate.py, bench/sweep/sweep.py and bench/plots/plot.py all read:
 
     --reward-noise SIGMA     r + N(0, SIGMA^2)
     --action-noise SIGMA     N(0, SIGMA^2) on the executed action in the normalised box [-1, 1], clipped

@@ -10,7 +10,7 @@
     calibration  the critic's return distribution against rollouts (--calibration-episodes)
     risk         the distortions of fractions (--risk) and their inverses
     tracking     Weights & Biases (--track)
-    naming       the setting label of a run's folder (no torch: bench/plot_runs.py reads it)
+    naming       the setting label of a run's folder (no torch: bench/plots/runs.py reads it)
     checks       UserError (one `error:` line, exit 2) and the checks of the flags
     forced_fractions  IQN's --tau-sampling distributions of the training and target fractions
 

@@ -5,7 +5,7 @@
     compiled_kernel(fn, enabled)          a part compiled on its own, opaque to its caller's graph
 
 EVENTS records what happened ("compiled update_critic", "captured update_critic", "fallback ...")
-so that a check (bench/gpu_check.py) can tell a captured run from one that fell back to eager.
+so that a check (bench/speed/gpu_check.py) can tell a captured run from one that fell back to eager.
 """
 
 import logging

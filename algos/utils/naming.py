@@ -1,5 +1,5 @@
 """How a run is named: its setting label, the flags of its config that change the task or what it
-optimises. One spelling for the run folders (utils.run), algos/evaluate.py and bench/plot_runs.py.
+optimises. One spelling for the run folders (utils.run), algos/evaluate.py and bench/plots/runs.py.
 Light to import: no torch."""
 
 from tasks.stochastic import NOISE_FLAGS

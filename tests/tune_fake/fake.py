@@ -1,5 +1,5 @@
 """A stand-in for an algorithm's script, for tests/test_tune.py (`--algos fake --algos-dir tests/tune_fake`):
-it takes the flags bench/tune.py gives a trial and writes what a script writes (config.json, eval.csv,
+it takes the flags bench/tuning/tune.py gives a trial and writes what a script writes (config.json, eval.csv,
 a checkpoint it resumes from, summary.json), in a fraction of a second and without torch.
 
 Its returns are known in advance: a trial whose folder number is 2 mod 3 (trial_0002, trial_0005, ...)
@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 
 @dataclass
-class Args:  # what bench/tune.py reads to check a search space: the flags and their defaults
+class Args:  # what bench/tuning/tune.py reads to check a search space: the flags and their defaults
     learning_rate: float = 1e-3
     delay: float = 0.05
     hidden_dim: int = 256

@@ -1,7 +1,7 @@
 """The seed sweeps of benchmark.sh: which runs there are, their commands, and running them, on this
 machine or as one SLURM job array.
 
-    python bench/sweep.py [flags] [-- flags for the scripts]     (benchmark.sh calls this)
+    python bench/sweep/sweep.py [flags] [-- flags for the scripts]     (benchmark.sh calls this)
 
 A sweep is algorithms x environments x numbers of quantiles x seeds; an expected-value baseline
 (td3, sac: no quantiles) runs once per environment and seed, without --n-quantiles. Each run writes
@@ -36,7 +36,9 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
+REPO_ROOT = Path(__file__).resolve().parents[2]
+if str(REPO_ROOT) not in sys.path:  # run as a file: the project root on the path, for `import bench.*`
+    sys.path.insert(0, str(REPO_ROOT))
 
 # The paper's sweep (section 4): 8 algorithms x 3 environments x 10 seeds, 1e6 steps, 5 deterministic
 # evaluation episodes every 1000 steps; the six distributional ones at 3 resolutions each, the two
@@ -404,7 +406,7 @@ def run_local(runs: list, settings: Settings, jobs: int, threads: int, gpus: lis
 
 def sbatch_array(args, output_dir: str, n_tasks: int, task: list) -> list:
     """`sbatch ... TEMPLATE TASK...`: a job array of n_tasks tasks, each running the command `task`
-    (the template's last line runs its arguments); its logs in OUTPUT_DIR/slurm/. bench/tune.py's
+    (the template's last line runs its arguments); its logs in OUTPUT_DIR/slurm/. bench/tuning/tune.py's
     workers are submitted with it too."""
     limit = f"%{args.array_parallel}" if args.array_parallel else ""
     cmd = ["sbatch", "--parsable", f"--array=0-{n_tasks - 1}{limit}",
@@ -429,7 +431,7 @@ def submit(cmd: list) -> str:
 
 
 def sbatch_command(args, settings: Settings, n_tasks: int, manifest: Path) -> list:
-    """`sbatch ... TEMPLATE python bench/sweep.py --slurm-task MANIFEST`: task i runs run i."""
+    """`sbatch ... TEMPLATE python bench/sweep/sweep.py --slurm-task MANIFEST`: task i runs run i."""
     return sbatch_array(args, settings.output_dir, n_tasks,
                         [settings.python, str(Path(__file__).resolve()), "--slurm-task", str(manifest)])
 
@@ -513,7 +515,7 @@ def parse_args(argv):
                     "machine or as a SLURM job array. Finished runs are skipped and unfinished ones resumed, "
                     "so the same command, run again, picks up what is missing.",
         epilog="other modes:  benchmark.sh --plot DIR [DIR ...] [--out FIGDIR]   figures and tables of sweeps\n"
-               "              benchmark.sh --speed [args]                              steps/s of every script (bench/speed.py)\n"
+               "              benchmark.sh --speed [args]                              steps/s of every script (bench/speed/speed.py)\n"
                "flags after a lone -- go to every script, e.g.  benchmark.sh -- --hidden-dim 64")
     p.add_argument("--algos", default=" ".join(ALGOS),
                    help="algorithms, i.e. scripts algos/<name>.py (default: all eight, the six distributional "
@@ -541,7 +543,7 @@ def parse_args(argv):
 
 
 def add_sbatch_flags(slurm):
-    """The flags that go to sbatch (sbatch_array reads them); bench/tune.py has them too."""
+    """The flags that go to sbatch (sbatch_array reads them); bench/tuning/tune.py has them too."""
     slurm.add_argument("--partition")
     slurm.add_argument("--time", help="time limit of each task, e.g. 24:00:00")
     slurm.add_argument("--cpus-per-task", type=int, help="CPUs of each task; its run gets as many torch threads")
@@ -552,7 +554,7 @@ def add_sbatch_flags(slurm):
     slurm.add_argument("--array-parallel", type=int, help="at most this many tasks at once (sbatch --array=...%%K)")
     slurm.add_argument("--sbatch-args", help="more sbatch flags, one string: '--constraint=a100 --nice=10'")
     slurm.add_argument("--template", default=str(Path(__file__).parent / "slurm_job.sh"),
-                       help="job script to submit; copy bench/slurm_job.sh and edit it (module loads, venv)")
+                       help="job script to submit; copy bench/sweep/slurm_job.sh and edit it (module loads, venv)")
 
 
 def main(argv=None) -> int:

@@ -1,6 +1,6 @@
 """The paper's figures and tables from a sweep's finished runs.
 
-    python bench/plot.py DIR [DIR ...] [--out FIGDIR]        (benchmark.sh --plot DIR calls this)
+    python bench/plots/plot.py DIR [DIR ...] [--out FIGDIR]        (benchmark.sh --plot DIR calls this)
 
 Reads every run folder of DIR (config.json, eval.csv, summary.json; a folder with summary.json is a
 finished run; only finished runs are used; of several DIRs, e.g. one sweep per setting, all together)
@@ -77,13 +77,14 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-if str(Path(__file__).resolve().parent) not in sys.path:  # plot_*.py beside it, however it is loaded
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
+ROOT = Path(__file__).resolve().parents[2]
+if str(ROOT) not in sys.path:  # run as a file: the project root on the path, for `import bench.*`
+    sys.path.insert(0, str(ROOT))
 
-from plot_figures import make_figures, rliable_figures  # noqa: E402
-from plot_runs import algo_order, load_runs, missing_report, n_order  # noqa: E402
-from plot_stats import baseline_pairs, improvements_per_n, iqm_estimates, score_matrices, strategy_pairs  # noqa: E402
-from plot_tables import iqm_rows, poi_rows, write_calibration_tables, write_rliable_tables, write_run_tables  # noqa: E402
+from bench.plots.figures import make_figures, rliable_figures  # noqa: E402
+from bench.plots.runs import algo_order, load_runs, missing_report, n_order  # noqa: E402
+from bench.plots.stats import baseline_pairs, improvements_per_n, iqm_estimates, score_matrices, strategy_pairs  # noqa: E402
+from bench.plots.tables import iqm_rows, poi_rows, write_calibration_tables, write_rliable_tables, write_run_tables  # noqa: E402
 
 
 class UserError(Exception):

@@ -1,4 +1,4 @@
-"""What bench/tune.py's studies leave to read: per study OUTPUT_DIR/<study>/tune.csv and tune.md (every
+"""What bench/tuning/tune.py's studies leave to read: per study OUTPUT_DIR/<study>/tune.csv and tune.md (every
 trial: parameters, score, state, steps reached, wall time; the best) and optuna's figures as PNGs; across
 studies OUTPUT_DIR/tune.md and tune.csv, the paper's rule applied: one shared set, each variant's own
 learning rates, against the scripts' defaults of now.
@@ -15,7 +15,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from tune import SCORE_EVALS, TRIAL_SEED, folder_of, load, quiet_optuna
+from bench.tuning.study import SCORE_EVALS, TRIAL_SEED, folder_of, load, quiet_optuna
 
 COLUMNS = ["number", "state", "score", "steps", "wall_s", "folder", "note"]
 

@@ -1,8 +1,8 @@
 """Same seed, same outputs: the check that a refactor changed no behaviour, bit for bit.
 
-    python bench/same_outputs.py make runs/same_before --tree /tmp/before   # the old code's outputs
-    python bench/same_outputs.py make runs/same_after                      # this tree's
-    python bench/same_outputs.py compare runs/same_before runs/same_after
+    python bench/experiments/same_outputs.py make runs/same_before --tree /tmp/before   # the old code's outputs
+    python bench/experiments/same_outputs.py make runs/same_after                      # this tree's
+    python bench/experiments/same_outputs.py compare runs/same_before runs/same_after
 
 `make` runs every script of a tree (its algos/) eagerly on the CPU (--no-compile, one thread, seed
 3) on Pendulum-v1 for 600 steps in each setting of SETTINGS: plain, --risk cvar, all four noise
@@ -25,7 +25,7 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 ALGOS = ["td3_qr", "sac_qr", "td3_iqn", "sac_iqn", "td3_fqf", "sac_fqf"]
 BASE = dict(env="Pendulum-v1", total_timesteps=600, learning_starts=100, eval_freq=200, eval_episodes=1,
             calibration_episodes=2, hidden_dim=32, batch_size=32, n_quantiles=5, seed=3, threads=1,

@@ -1,11 +1,11 @@
-"""The baselines against SB3's own TD3 and SAC (bench/sb3_peer.py's runs): rliable's IQM per agent and
+"""The baselines against SB3's own TD3 and SAC (bench/peers/sb3_peer.py's runs): rliable's IQM per agent and
 P(ours > SB3's), from a folder of run folders (issue 25 item 2).
 
-    python bench/peer_table.py runs/baselines_pendulum [--last-evals 5] [--out docs/figures/baselines]
+    python bench/peers/peer_table.py runs/baselines_pendulum [--last-evals 5] [--out docs/figures/baselines]
 
-A run's score is the mean of its last --last-evals evaluations (the sweep's scoring, bench/plot_runs.py);
+A run's score is the mean of its last --last-evals evaluations (the sweep's scoring, bench/plots/runs.py);
 each agent's IQM with its stratified bootstrap 95% CI, and P(X > Y) with its CI, for td3 against
-sb3_td3 and sac against sb3_sac, per environment (bench/plot_stats.py's seeded bootstrap). Prints a
+sb3_td3 and sac against sb3_sac, per environment (bench/plots/stats.py's seeded bootstrap). Prints a
 Markdown table; --out also writes it as peers.md and peers.csv.
 """
 
@@ -18,8 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from plot_stats import improvement_estimates, iqm_estimates  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]
+if str(ROOT) not in sys.path:  # run as a file: the project root on the path, for `import bench.*`
+    sys.path.insert(0, str(ROOT))
+from bench.plots.stats import improvement_estimates, iqm_estimates  # noqa: E402
 
 PAIRS = [("td3", "sb3_td3"), ("sac", "sb3_sac")]
 

@@ -1,6 +1,6 @@
 """Which way the agents trained on tasks.risky:RiskyChoice-v0 take, per --risk setting and algorithm.
 
-    python bench/risk_choice.py runs/risky [--out FIGDIR] [--algos "sac_qr sac_iqn sac_fqf"]
+    python bench/experiments/risk_choice.py runs/risky [--out FIGDIR] [--algos "sac_qr sac_iqn sac_fqf"]
 
 Reads every finished run folder under DIR (at any depth: one sweep folder per setting, as the README's
 commands make them) whose environment is RiskyChoice-v0, rebuilds its final actor from model.pt
@@ -21,14 +21,17 @@ one dot per seed, the bar their mean).
 
 import argparse
 import csv
-import importlib.util
 import json
 import math
 import sys
 from collections import defaultdict
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
+if str(ROOT) not in sys.path:  # run as a file: the project root on the path, for `import bench.*`
+    sys.path.insert(0, str(ROOT))
+from bench.paths import load_algo  # noqa: E402
+
 TASK = "RiskyChoice-v0"
 
 
@@ -39,11 +42,7 @@ class UserError(Exception):
 def load_evaluate():
     """algos/evaluate.py, whose load_model and load_script this uses; loading it puts the algos folder
     on sys.path (the scripts, and critic_risk_values, import utils.* from it)."""
-    spec = importlib.util.spec_from_file_location("algos_evaluate", ROOT / "algos" / "evaluate.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_algo("evaluate")
 
 
 def setting_name(config: dict) -> str:

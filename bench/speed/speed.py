@@ -21,7 +21,7 @@ import sys
 import tempfile
 import time
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 ALGOS = ["td3_qr", "td3_iqn", "td3_fqf", "sac_qr", "sac_iqn", "sac_fqf"]
 
 

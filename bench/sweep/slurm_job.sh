@@ -7,9 +7,9 @@
 # the set-up your nodes need before the last line (module load, activating an environment).
 #
 # benchmark.sh gives this script the task's command as its arguments:
-#     PYTHON bench/sweep.py --slurm-task MANIFEST
+#     PYTHON bench/sweep/sweep.py --slurm-task MANIFEST
 # which runs run number $SLURM_ARRAY_TASK_ID of MANIFEST with --resume, unless it has finished;
-# benchmark.sh --tune --slurm: PYTHON bench/tune.py --worker DIR/tune.json, a worker that pulls trials
+# benchmark.sh --tune --slurm: PYTHON bench/tuning/tune.py --worker DIR/tune.json, a worker that pulls trials
 # from the studies until each has its budget.
 #
 #SBATCH --job-name=distrl-bench

@@ -1,7 +1,7 @@
 """The GPU check: one call of at most 8 minutes on an air-gapped GPU node (PyTorch with CUDA and the
 usual scientific packages installed, nothing else), everything else from a folder of wheels.
 
-    python bench/gpu_check.py --wheels DIR [--out DIR]
+    python bench/speed/gpu_check.py --wheels DIR [--out DIR]
 
 Stages, in order, each a subprocess (the smoke runs a pool of them) under its own time limit, its
 log kept in --out; each stage's lines are printed, and summary.txt rewritten, as soon as it ends, so
@@ -18,9 +18,9 @@ a stage that times out or crashes loses no line of the ones before it:
                     ("compiled-FALLBACK" / "compiled-UNCAPTURED": never shown as a compiled speed)
     tests  (90 s)   pytest: the resume, RNG and capturable tests of tests/test_resume_anywhere.py,
                     tests/test_gpu_path.py and tests/test_cuda_graphs.py (the CUDA ones skip without a GPU)
-    speed  (120 s)  bench/speed.py --modes "compiled eager" at N = 25 for td3_qr, sac_qr and sac_fqf
+    speed  (120 s)  bench/speed/speed.py --modes "compiled eager" at N = 25 for td3_qr, sac_qr and sac_fqf
                     on Hopper-v5, calibration off (the smoke runs' configuration: inductor's cache is warm)
-    peers  (60 s)   SB3 TD3 / SAC and sb3-contrib TQC (bench/speed.py --peers) on the same GPU, in a
+    peers  (60 s)   SB3 TD3 / SAC and sb3-contrib TQC (bench/speed/speed.py --peers) on the same GPU, in a
                     process of their own: a crash there loses no script row
 
 On a machine without a GPU it runs end to end and says "no GPU: ..." for what needs one: the smoke
@@ -77,7 +77,7 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 STAGES = {"setup": 20, "smoke": 180, "tests": 90, "speed": 120, "peers": 60}  # seconds: 470 together
 BUDGET_S = 480  # the whole check, setup included: every stage's limit is cut to what is left of it
 OUT_FILES = ["summary.txt", "setup.log", "smoke.log", "tests.log", "speed.log", "speed.md", "speed.json", "peers.log"]
@@ -86,7 +86,7 @@ SPEED_ALGOS = ["td3_qr", "sac_qr", "sac_fqf"]
 ENV, N = "Hopper-v5", 25
 # The smoke runs: 300 steps, the first 100 random; synchronisations and steps/s counted between two steps
 SMOKE_STEPS, LEARNING_STARTS, WINDOW = 300, 100, (150, 250)
-# The speed runs (bench/speed.py): updates from step 101, measured over steps 300 to 800
+# The speed runs (bench/speed/speed.py): updates from step 101, measured over steps 300 to 800
 SPEED_FLAGS = ["--env", ENV, "--n-quantiles", str(N), "--learning-starts", str(LEARNING_STARTS), "--warmup", "200"]
 GOAL = ("sac_qr (compiled)", 725.0)  # LeanRL's compiled SAC (an expected-value critic) on one H100
 # The tests stage: pytest -k selections, two processes side by side. Not the sync-count tests (12 x 2
@@ -96,7 +96,7 @@ TEST_FILES = ["tests/test_resume_anywhere.py", "tests/test_gpu_path.py", "tests/
 TEST_GROUPS = [("resume and RNG", TEST_FILES[:2], "resume or rng"),
                ("capturable (eager and compiled)", ["tests/test_cuda_graphs.py"], "capturable")]
 
-# What the scripts (and bench/speed.py) import, in an order where a missing dependency is named by
+# What the scripts (and bench/speed/speed.py) import, in an order where a missing dependency is named by
 # itself: tyro before its users, glfw and imageio before gymnasium's MuJoCo renderer imports them.
 REQUIRED = ["torch", "numpy", "gymnasium", "docstring_parser", "tyro", "tqdm", "absl", "google.protobuf",
             "tensorboard", "torch.utils.tensorboard", "tensorboard.backend.event_processing.event_accumulator",
@@ -143,7 +143,7 @@ print("SETUP " + json.dumps(dict(cuda=cuda, device=torch.cuda.get_device_name() 
 
 
 def start(cmd, log, env):
-    log.write("$ " + shlex.join(["<the import check of bench/gpu_check.py>" if arg == IMPORT_CHECK else arg for arg in cmd]) + "\n")
+    log.write("$ " + shlex.join(["<the import check of bench/speed/gpu_check.py>" if arg == IMPORT_CHECK else arg for arg in cmd]) + "\n")
     log.flush()
     return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, env=env, start_new_session=True)
 
@@ -338,7 +338,7 @@ def stage_smoke(summary, limit, env, gpu, opts, out, cores):
                     failed |= bad
         head = (f"smoke: {len(done)} run{'s' * (len(done) != 1)} of {SMOKE_STEPS} steps on {ENV}, N = {N}, {parallel} at a time, "
                 f"in {time.time() - started:.0f} s (limit {limit:.0f} s); syncs and steps/s between steps "
-                f"{WINDOW[0]} and {WINDOW[1]} (runs side by side: bench/speed.py's are the speeds to quote)")
+                f"{WINDOW[0]} and {WINDOW[1]} (runs side by side: bench/speed/speed.py's are the speeds to quote)")
         tail = [] if "compiled" in modes else [
             "  compiled: no GPU: not run (compiling the six scripts' updates on a CPU takes minutes: on a 2-core one "
             "35 s for td3_qr to 65 s for sac_fqf, each; --cpu-compiled runs them anyway; tests/test_compiled_update.py "
@@ -418,22 +418,22 @@ def stage_tests(summary, limit, env, gpu, setup):
 
 
 def speed_rows(text):
-    """bench/speed.py's progress lines: `label N=25: 712.3 steps/s (note)` -> [(label, sps, note)]."""
+    """bench/speed/speed.py's progress lines: `label N=25: 712.3 steps/s (note)` -> [(label, sps, note)]."""
     rows = re.findall(r"^(\S+(?: \((?:compiled|eager)\))?) N=\d+: (\S+) steps/s(?: \((.*)\))?$", text, re.M)
     return [(label, float(sps), note) for label, sps, note in rows]
 
 
 def stage_speed(summary, limit, env, gpu, out, measure):
     if not gpu:
-        summary.add("speed: no GPU: skipped (bench/speed.py --modes \"compiled eager\" times the scripts on a CPU; "
+        summary.add("speed: no GPU: skipped (bench/speed/speed.py --modes \"compiled eager\" times the scripts on a CPU; "
                     "docs/speed.md has this machine's table)")
         return
-    cmd = [sys.executable, "bench/speed.py", *SPEED_FLAGS, "--measure", str(measure), "--algos", " ".join(SPEED_ALGOS),
+    cmd = [sys.executable, "bench/speed/speed.py", *SPEED_FLAGS, "--measure", str(measure), "--algos", " ".join(SPEED_ALGOS),
            "--modes", "compiled eager", "--output", str(out / "speed.md")]
     rc, seconds, text = run_logged(cmd, out / "speed.log", limit, env)
     rows = {label: (sps, note) for label, sps, note in speed_rows(text)}
     state = "TIMEOUT" if rc is None else f"exit {rc}"
-    lines = [f"speed: bench/speed.py on {ENV}, N = {N}, steps/s over steps {LEARNING_STARTS + 200} to "
+    lines = [f"speed: bench/speed/speed.py on {ENV}, N = {N}, steps/s over steps {LEARNING_STARTS + 200} to "
              f"{LEARNING_STARTS + 200 + measure}, one run at a time ({state}, {seconds:.0f} s, limit {limit:.0f} s)"]
     for algo in SPEED_ALGOS:
         cells = []
@@ -452,14 +452,14 @@ def stage_speed(summary, limit, env, gpu, out, measure):
 
 def stage_peers(summary, limit, env, gpu, setup, out, measure):
     if not gpu:
-        summary.add("peers: no GPU: skipped (bench/speed.py --peers times SB3 on a CPU)")
+        summary.add("peers: no GPU: skipped (bench/speed/speed.py --peers times SB3 on a CPU)")
         return
     missing = {k: v for k, v in setup["optional"].items() if k in ("stable_baselines3", "sb3_contrib") and v}
     if missing:
         summary.add(f"peers: stable-baselines3 / sb3-contrib not installed ({'; '.join(missing.values())}): skipped "
                     "(their wheels: stable_baselines3-2.9.2 and sb3_contrib-2.9.2, see this script's docstring)")
         return
-    cmd = [sys.executable, "bench/speed.py", *SPEED_FLAGS, "--algos", "", "--peers", "--peer-measure", str(measure)]
+    cmd = [sys.executable, "bench/speed/speed.py", *SPEED_FLAGS, "--algos", "", "--peers", "--peer-measure", str(measure)]
     rc, seconds, text = run_logged(cmd, out / "peers.log", limit, env)
     rows = re.findall(r"^(sb3_td3|sb3_sac|tqc N=\d+): (\S+) steps/s$", text, re.M)
     state = "TIMEOUT" if rc is None else f"exit {rc}"
@@ -492,7 +492,7 @@ def stage_setup(summary, limit, env, wheels, out):
         name, why = json.loads(failed[-1])
         verb = "make" if name.endswith("(gym.make)") else "import"
         summary.error(f"error: cannot {verb} {name.replace(' (gym.make)', '')} ({why})"
-                      + ("; with --wheels, add its wheel (bench/gpu_check.py's docstring lists them)" if verb == "import" else ""))
+                      + ("; with --wheels, add its wheel (bench/speed/gpu_check.py's docstring lists them)" if verb == "import" else ""))
     facts = re.findall(r"^SETUP (.*)$", text, re.M)
     if rc != 0 or not facts:
         last = [line for line in text.splitlines() if line.strip()][-1:] or ["no output"]

@@ -18,7 +18,7 @@ How a trial runs (the same locally and on SLURM):
   OUTPUT_DIR/<study>/trial_<number>/ (the script's config.json, eval.csv, checkpoint.pt, ...; its
   output in run.log); the worker reads eval.csv as it grows and reports each evaluation's score;
 - the score: the mean of the last 5 evaluation returns, as the sweep's rliable figures score a run
-  (bench/plot_runs.final_score); at each evaluation the mean of the last 5 so far, so that the pruner
+  (bench/plots/runs.final_score); at each evaluation the mean of the last 5 so far, so that the pruner
   compares trials at the same step;
 - a pruned trial's process is stopped and its folder gets pruned.json; a failed one's failed.json;
 - an interrupted trial (Ctrl-C, scancel, a SLURM requeue or preemption) is failed and queued again
@@ -42,24 +42,23 @@ import socket
 import subprocess
 import sys
 import time
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
-if str(Path(__file__).resolve().parent) not in sys.path:  # sweep.py and tune_report.py beside it, however it is loaded
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-import sweep  # noqa: E402
-from sweep import INTERRUPTED, REPO_ROOT, Attempt, Run, Settings, StopSignal, UserError, lock_run, plural  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]
+if str(ROOT) not in sys.path:  # run as a file: the project root on the path, for `import bench.*`
+    sys.path.insert(0, str(ROOT))
+from bench.sweep import sweep  # noqa: E402
+from bench.sweep.sweep import (INTERRUPTED, REPO_ROOT, Attempt, Run, Settings, StopSignal, UserError, lock_run,  # noqa: E402
+                               plural)
+from bench.tuning import report  # noqa: E402
+from bench.tuning.study import (SCORE_EVALS, TRIAL_SEED, folder_of, load, open_storage, quiet_optuna)  # noqa: E402
 
 # The paper's protocol: every base algorithm x fraction strategy x N, on Humanoid alone
 PAPER_ALGOS = [algo for algo in sweep.ALGOS if algo not in sweep.EXPECTED_VALUE]
 PAPER_ENV = "HumanoidBulletEnv-v0"
 TRIALS = 105  # the paper's budget: 105 hyperparameter sets per variant
 TOTAL_TIMESTEPS = 500_000  # each set trained for up to 5e5 steps
-PRUNE_AFTER = 1 / 3  # the median pruner from a third of the steps on
-STARTUP_TRIALS = 5  # optuna's default: the pruner waits for 5 finished trials to take a median of
-SCORE_EVALS = 5  # a trial's score: the mean of its last 5 evaluations, the sweep's rliable score
-TRIAL_SEED = 1  # every trial the same seed: trials differ by their parameters alone
 HEARTBEAT_S = 30  # a running trial's worker writes its time this often (or 4 times per STALE_S) ...
 STALE_S = 300  # ... and a trial whose heartbeat is older than this lost its worker: retried
 POLL_S = 0.2  # how often a worker reads its trial's eval.csv (a small file: cheap)
@@ -206,38 +205,6 @@ def study_name(env: str, algo: str, n) -> str:
     return Run(env, algo, n, TRIAL_SEED).name.rsplit("__s", 1)[0]
 
 
-def open_storage(url: str):
-    """An optuna storage: `journal:FILE` (a journal file, e.g. on a cluster's shared file system) or
-    any RDB URL (sqlite:///FILE, postgresql://..., mysql://...)."""
-    import optuna
-    if url.startswith("journal:"):
-        from optuna.storages.journal import JournalFileBackend, JournalFileOpenLock
-        path = url[len("journal:"):]
-        # the open() lock: symlinks are not atomic on every network file system
-        return optuna.storages.JournalStorage(JournalFileBackend(path, lock_obj=JournalFileOpenLock(path)))
-    engine = {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else None  # workers write at once
-    return optuna.storages.RDBStorage(url, engine_kwargs=engine)
-
-
-def quiet_optuna():
-    import optuna
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
-    warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
-
-
-def load(config: dict, spec: dict, worker: int = 0):
-    """The study of `spec` with the median pruner and this worker's TPE sampler, seeded from
-    --sampler-seed, the worker's index and the trials the study holds already: parallel workers, and a
-    command run again, draw other startup sets (the same seed again would repeat the same ones)."""
-    import optuna
-    pruner = optuna.pruners.MedianPruner(n_startup_trials=STARTUP_TRIALS,
-                                         n_warmup_steps=int(config["total_timesteps"] * PRUNE_AFTER))
-    study = optuna.load_study(study_name=spec["name"], storage=open_storage(config["storage"]), pruner=pruner)
-    seed = (config["sampler_seed"] * 1_000_003 + worker * 10_007 + len(study.get_trials(deepcopy=False))) % 2**32
-    study.sampler = optuna.samplers.TPESampler(seed=seed)
-    return study
-
-
 def protocol(config: dict, spec: dict) -> dict:
     """What must not change within one study (--trials may: a study can be extended)."""
     return {key: config[key] for key in ["total_timesteps", "eval_freq", "eval_episodes", "extra_args"]} | \
@@ -279,10 +246,6 @@ def requeue(study, trial, why: str):
     """Queue a failed trial again with its parameters and folder: it resumes from its checkpoint."""
     study.enqueue_trial(trial.params, user_attrs={"folder": trial.user_attrs.get("folder", folder_of(trial)),
                                                   "retry_of": trial.number, "why": why})
-
-
-def folder_of(trial) -> str:
-    return trial.user_attrs.get("folder") or f"trial_{trial.number:04d}"
 
 
 def retry_stale(study, stale_s: float = STALE_S):
@@ -603,8 +566,7 @@ def main(argv=None) -> int:
     quiet_optuna()
     prepare_studies(config, create=not args.report)
     if args.report:
-        import tune_report
-        return tune_report.write(config)
+        return report.write(config)
     config_path = Path(config["output_dir"]) / "tune.json"
     config_path.parent.mkdir(parents=True, exist_ok=True)
     with open(config_path, "w") as f:
@@ -612,8 +574,7 @@ def main(argv=None) -> int:
     if args.slurm:
         return submit_slurm(args, config, config_path)
     code = run_local(config, config_path, jobs, threads)
-    import tune_report
-    tune_report.write(config)
+    report.write(config)
     if code == 130:
         print("interrupted: run the same command again to continue (queued trials resume from their checkpoints)")
     return code

@@ -1,4 +1,4 @@
-"""The figures of bench/plot.py (matplotlib, Agg, PNG at 120 dpi): learning curves (the fraction
+"""The figures of bench/plots/plot.py (matplotlib, Agg, PNG at 120 dpi): learning curves (the fraction
 strategies, the resolutions, TD3 against SAC, the settings of one environment), the calibration W1
 over training and return against W1, and rliable's (the IQM with its interval, performance
 profiles, the probability of improvement). An expected-value agent (td3, sac: no N) is drawn in
@@ -7,18 +7,14 @@ function saves its figures and appends their paths to `written`. docs/plot-outpu
 every figure.
 """
 
-import sys
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
-if str(Path(__file__).resolve().parent) not in sys.path:  # its siblings, however it is loaded
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from plot_runs import (BASES, EXPECTED_VALUE, STRATEGIES, algo_label, algo_order, calibrated, calibration_score,  # noqa: E402
+from bench.plots.runs import (BASES, EXPECTED_VALUE, STRATEGIES, algo_label, algo_order, calibrated, calibration_score,  # noqa: E402
                        final_score, n_order, n_part, split_algo)
-from plot_stats import ALL_ENVS, curve_over_seeds, profile_estimates  # noqa: E402
+from bench.plots.stats import ALL_ENVS, curve_over_seeds, profile_estimates  # noqa: E402
 
 STRATEGY_COLORS = {"qr": "tab:blue", "iqn": "tab:orange", "fqf": "tab:green"}
 BASE_COLORS = {"td3": "tab:red", "sac": "tab:purple"}

@@ -1,22 +1,18 @@
-"""The tables of bench/plot.py: what each holds (its rows: per environment, algorithm and N, or per
+"""The tables of bench/plots/plot.py: what each holds (its rows: per environment, algorithm and N, or per
 run) and how it is written, as CSV (every float to 6 significant digits) and as Markdown (one table
 per environment): summary, runs, compute_time, calibration, and rliable's iqm and
 probability_of_improvement. docs/plot-outputs.md describes every column.
 """
 
 import csv
-import sys
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
-if str(Path(__file__).resolve().parent) not in sys.path:  # its siblings, however it is loaded
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from plot_runs import (BASES, EXPECTED_VALUE, NO_N, algo_order, calibrated, calibration_score, final_score,  # noqa: E402
+from bench.plots.runs import (BASES, EXPECTED_VALUE, NO_N, algo_order, calibrated, calibration_score, final_score,  # noqa: E402
                        n_cell, n_order, split_algo)
-from plot_stats import ALL_ENVS, mean_std, spearman  # noqa: E402
+from bench.plots.stats import ALL_ENVS, mean_std, spearman  # noqa: E402
 
 
 # ---------------------------------------------------------------------------------------------

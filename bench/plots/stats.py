@@ -1,20 +1,15 @@
-"""The statistics of bench/plot.py: over seeds (a curve's mean and std on the steps every seed has,
+"""The statistics of bench/plots/plot.py: over seeds (a curve's mean and std on the steps every seed has,
 mean and std of a value, Spearman's rank correlation), and rliable's (Agarwal et al. 2021, "Deep RL
 at the edge of the statistical precipice"): the score matrices per environment and across
 environments (min-max normalised), the interquartile mean, performance profiles and the
 probability of improvement, each with its stratified bootstrap 95% interval, seeded entry by entry.
 """
 
-import sys
 from collections import defaultdict
-from pathlib import Path
 
 import numpy as np
 
-if str(Path(__file__).resolve().parent) not in sys.path:  # its sibling plot_runs, however it is loaded
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from plot_runs import BASES, STRATEGIES, algo_order, final_score, n_order  # noqa: E402
+from bench.plots.runs import BASES, STRATEGIES, algo_order, final_score, n_order  # noqa: E402
 
 ALL_ENVS = "all_envs"  # the file prefix and table label of the aggregate across environments
 

@@ -1,6 +1,6 @@
 """SB3's own TD3 and SAC as peers of algos/td3.py and algos/sac.py: are the baselines fair? (issue 25)
 
-    python bench/sb3_peer.py --algo sac --env Pendulum-v1 --seed 1 --total-timesteps 20000 \
+    python bench/peers/sb3_peer.py --algo sac --env Pendulum-v1 --seed 1 --total-timesteps 20000 \
         --eval-freq 1000 --output-dir runs/sb3_pendulum
 
 Trains stable_baselines3.TD3 / SAC (a benchmark-only dependency: pip install stable-baselines3, not
@@ -13,7 +13,7 @@ coefficient tuned from 0.2 ("auto_0.2") towards -dim(A). Everything else is SB3'
 initialisation, its log-std bounds). It evaluates like the scripts: every --eval-freq steps,
 --eval-episodes deterministic episodes on a separate environment reset once with seed + 10000, and
 writes the same eval.csv (step, mean_return, std_return, wall_time), config.json and summary.json
-into OUTPUT_DIR/ENV__sb3_ALGO__s<seed>, so bench/plot_runs.py and the comparison read both alike.
+into OUTPUT_DIR/ENV__sb3_ALGO__s<seed>, so bench/plots/runs.py and the comparison read both alike.
 """
 
 import argparse
@@ -25,7 +25,11 @@ import time
 
 import numpy as np
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+if ROOT not in sys.path:  # run as a file: the project root on the path, for `import bench.*`
+    sys.path.insert(0, ROOT)
+from bench.paths import algos_on_path  # noqa: E402
+
 LEARNING_RATE = {"sac": 3e-4, "td3": 1e-3}
 
 
@@ -46,11 +50,11 @@ def main():
         from stable_baselines3.common.callbacks import BaseCallback
         from stable_baselines3.common.noise import NormalActionNoise
     except ImportError:
-        sys.exit("error: bench/sb3_peer.py needs stable-baselines3, a benchmark-only peer: pip install stable-baselines3")
+        sys.exit("error: bench/peers/sb3_peer.py needs stable-baselines3, a benchmark-only peer: pip install stable-baselines3")
     import gymnasium as gym
     import torch
 
-    sys.path.insert(0, os.path.join(ROOT, "algos"))
+    algos_on_path()
     from utils.envs import make_env
 
     torch.set_num_threads(args.threads)

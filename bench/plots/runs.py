@@ -1,4 +1,4 @@
-"""Reading a sweep for bench/plot.py: its run folders as RunResult (config.json, eval.csv,
+"""Reading a sweep for bench/plots/plot.py: its run folders as RunResult (config.json, eval.csv,
 calibration.csv, summary.json), the grid of algorithms (base algorithm x fraction strategy, and each
 base's expected-value agent, which has no N: n_quantiles None), a run's scores (the mean of its last
 evaluations and calibrations), and which runs asked for have not finished.
@@ -10,16 +10,14 @@ config.json: the spelling of its run folder's name.
 import csv
 import json
 import re
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-ALGOS_DIR = Path(__file__).resolve().parent.parent / "algos"
-if str(ALGOS_DIR) not in sys.path:  # utils.naming (no torch: it imports tasks.stochastic alone)
-    sys.path.append(str(ALGOS_DIR))
+from bench.paths import algos_on_path
 
+algos_on_path()  # utils.naming (no torch: it imports tasks.stochastic alone)
 from utils.naming import setting_label  # noqa: E402
 
 BASES = {"td3": "TD3", "sac": "SAC"}
@@ -53,7 +51,7 @@ class RunResult:
 
     @property
     def name(self) -> str:
-        """The sweep's folder name of the run (bench/sweep.py's Run.name)."""
+        """The sweep's folder name of the run (bench/sweep/sweep.py's Run.name)."""
         env = self.env.replace(":", "_").replace("/", "_")
         return f"{env}__{self.algo}{n_part(self.n_quantiles)}__s{self.seed}"
 

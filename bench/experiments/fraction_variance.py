@@ -1,6 +1,6 @@
 """The variance the fractions of each --fraction-sampling scheme give the IQN critic's gradient.
 
-    python bench/fraction_variance.py [--n-quantiles "7 51 100"] [--draws 200] [--script sac_iqn] [--batch-seed 1]
+    python bench/experiments/fraction_variance.py [--n-quantiles "7 51 100"] [--draws 200] [--script sac_iqn] [--batch-seed 1]
 
 The question of issue 11: with one set of fractions shared by the batch, the rows' errors are
 correlated and the batch average no longer reduces them. The check:
@@ -21,27 +21,17 @@ Prints a Markdown table. tests/test_fraction_schemes.py runs the same check on a
 """
 
 import argparse
-import importlib.util
 import os
 import sys
 
 import torch
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-ALGOS_DIR = os.path.join(ROOT, "algos")
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+if ROOT not in sys.path:  # run as a file: the project root on the path, for `import bench.*`
+    sys.path.insert(0, ROOT)
+from bench.paths import load_algo  # noqa: E402
+
 SCHEMES = ["per-row", "pool", "shared"]
-
-
-def load_script(name: str):
-    """algos/<name>.py as a module, with the algos folder on sys.path: the scripts import utils.* and
-    tasks.* from it."""
-    if ALGOS_DIR not in sys.path:
-        sys.path.insert(0, ALGOS_DIR)
-    spec = importlib.util.spec_from_file_location(f"algos_{name}", os.path.join(ALGOS_DIR, f"{name}.py"))
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up here
-    spec.loader.exec_module(module)
-    return module
 
 
 def true_distribution(obs, actions):
@@ -95,7 +85,7 @@ def main():
     p.add_argument("--batch-seed", type=int, default=1,
                    help="seed of the one fixed batch (and of the fractions' draws); the ratios move with it")
     args = p.parse_args()
-    m = load_script(args.script)
+    m = load_algo(args.script)
     critic = fitted_critic(m, fit_steps=args.fit_steps)
     ns = [int(n) for n in args.n_quantiles.split()]
     table = {}

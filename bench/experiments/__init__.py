@@ -1,0 +1,1 @@
+"""Single experiments, one script each: risk_choice.py, fraction_variance.py, same_outputs.py, quantile_gap.py."""
