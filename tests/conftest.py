@@ -5,7 +5,7 @@ test_checkpoint.py, test_stochastic.py, test_calibration.py, test_risk.py, ...);
 script (the losses, targets, fractions, the update, learning, the command line, bad input, resume)
 is parametrized over the script names in ALGOS (or the TD3 / SAC / QR subsets derived from it).
 
-    python -m pytest -q tests        (from the repository root)
+    python -m pytest -q -n 2 tests   (from the repository root; without -n 2: the same tests in one process)
 """
 
 import csv

@@ -7,6 +7,7 @@ is tested once (tests/test_run.py, tests/test_checkpoint.py, ...)."""
 import dataclasses
 import math
 import os
+import sys
 
 import pytest
 import torch
@@ -71,15 +72,23 @@ def test_td3_target_and_loss_by_hand():
     assert torch.allclose(q.grad, q.detach() - target)  # 2 (Q - y) / B, B = 2
 
 
-def test_help_and_the_refused_flags(baseline, run_script_argv, assert_error_exit, tmp_path):
+def test_help_and_the_refused_flags(baseline, run_script_argv, assert_error_exit, tmp_path, monkeypatch, capsys):
+    """--help and one refused flag from the command line (a process each); the other refusals through
+    the same utils.run.main in this process (sys.argv as the command line gives it): one error line each."""
+    from utils import run as run_module
+
     name = name_of(baseline)
     proc = run_script_argv(name, "--help")
     assert proc.returncode == 0 and "--learning-rate" in proc.stdout and "--n-quantiles" not in proc.stdout
-    for argv, named in [(["--n-quantiles", "7"], "--n-quantiles"), (["--kappa=2"], "--kappa"),
-                        (["--risk", "cvar"], "--risk"), (["--gamma", "1.5"], "--gamma"),
+    proc = run_script_argv(name, "--env", "Pendulum-v1", "--output-dir", str(tmp_path), "--n-quantiles", "7")
+    assert "--n-quantiles" in assert_error_exit(proc, code=2)
+    for argv, named in [(["--kappa=2"], "--kappa"), (["--risk", "cvar"], "--risk"), (["--gamma", "1.5"], "--gamma"),
                         (["--batch-size", "0"], "--batch-size")]:
-        proc = run_script_argv(name, "--env", "Pendulum-v1", "--output-dir", str(tmp_path), *argv)
-        assert named in assert_error_exit(proc, code=2)
+        monkeypatch.setattr(sys, "argv", [f"{name}.py", "--env", "Pendulum-v1", "--output-dir", str(tmp_path), *argv])
+        with pytest.raises(SystemExit) as exit_:
+            run_module.main(baseline.train, baseline.Args)
+        err = capsys.readouterr().err
+        assert exit_.value.code == 2 and err.startswith("error: ") and err.count("\n") == 1 and named in err, err
     assert not any(tmp_path.iterdir()), "a refused run leaves no folder"
 
 

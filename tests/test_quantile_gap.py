@@ -1,0 +1,55 @@
+"""bench/experiments/quantile_gap.py (issue 30's ladder) on fake rung folders: the scores, the runs made
+before joining their rung (marked), P(rung > sac_qr), and the policy entropy read off the alpha loss."""
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+
+from tests.conftest import load_bench
+
+
+def fake_run(folder, algo, seed, returns, alphas=(), entropy=None):
+    """A finished run folder: config.json, eval.csv, summary.json, and TensorBoard scalars: the alpha
+    and the alpha loss SAC logs for a policy of the given entropy, -log(alpha) (-entropy - dim(A))."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    run = folder / f"HopperBulletEnv-v0__{algo}__N7__s{seed}"
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"algo": algo, "env": "HopperBulletEnv-v0", "seed": seed,
+                                                 "n_quantiles": 7}))
+    with open(run / "eval.csv", "w", newline="") as f:
+        csv.writer(f).writerows([["step", "mean_return", "std_return", "wall_time"],
+                                 *[[1000 * (k + 1), r, 0.0, 1.0] for k, r in enumerate(returns)]])
+    with SummaryWriter(str(run)) as writer:
+        for k, alpha in enumerate(alphas):
+            step = 41_000 + 100 * k
+            writer.add_scalar("losses/alpha", alpha, step)
+            writer.add_scalar("losses/alpha_loss", -math.log(alpha) * (-entropy - 3), step)
+    (run / "summary.json").write_text("{}")
+    return run
+
+
+def test_the_ladder_table_and_the_entropy(tmp_path):
+    gap = load_bench("experiments.quantile_gap")
+    runs = tmp_path / "runs"
+    # sac_qr seeds 4 and 5 made here; seeds 1-3 join from docs/figures/hopper50k_lr3e-4/runs.csv
+    fake_run(runs / "qr", "sac_qr", 4, [0, 0, 100, 100, 100, 100, 100], alphas=[0.1, 0.05], entropy=-1.5)
+    fake_run(runs / "qr", "sac_qr", 5, [0, 0, 200, 200, 200, 200, 200])
+    fake_run(runs / "iqn_fixed", "sac_iqn", 1, [0, 5000, 3000, 3000, 3000, 3000, 3000])  # above every sac_qr run
+    assert gap.main([str(runs), "--out", str(tmp_path / "out"), "--reps", "50"]) == 0
+    with open(tmp_path / "out" / "ladder.csv") as f:
+        rows = {row["rung"]: row for row in csv.DictReader(f)}
+    assert rows["qr"]["seeds"] == "5"
+    assert rows["qr"]["scores (seed: score; * made before, reused)"] == "1: 922.9* 2: 1551.9* 3: 1019.1* 4: 100.0 5: 200.0"
+    assert rows["iqn_fixed"]["P(rung > sac_qr) [95% CI]"] == "1.00 [1.00, 1.00]"
+    assert rows["iqn_fixed"]["IQM [95% CI]"] == "3000.00 [3000.00, 3000.00]"
+    assert rows["sac"]["scores (seed: score; * made before, reused)"] == "1: 1235.3* 2: 1031.3* 3: 941.9*"
+    for name in ("ladder.md", "curves.png", "mechanisms.png", "mechanisms.md"):
+        assert (tmp_path / "out" / name).stat().st_size > 0
+    entropy = gap.scalars(runs / "qr" / "HopperBulletEnv-v0__sac_qr__N7__s4")["entropy"]
+    assert entropy[0].tolist() == [41_000, 41_100]
+    np.testing.assert_allclose(entropy[1], [-1.5, -1.5], rtol=1e-5)  # float32 in the event file
+    assert "-1.5" in (tmp_path / "out" / "mechanisms.md").read_text()
