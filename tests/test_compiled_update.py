@@ -91,7 +91,7 @@ def m(request):
 def _critic_and_inputs(m):
     torch.manual_seed(0)
     obs, act = torch.randn(6, 3), torch.randn(6, 2)
-    if hasattr(m, "fixed_fractions"):
+    if hasattr(m, "QuantileCritics"):
         critic = m.QuantileCritics(3, 2, 16, 5, 2)
         return critic, lambda net, a: net(obs, a).mean(-1), act
     if hasattr(m, "FractionProposals"):
