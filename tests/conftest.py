@@ -277,15 +277,38 @@ def e2e_run(request, e2e_runs):
 def risky_runs(tmp_path_factory):
     """sac_qr trained briefly on tasks.risky:RiskyChoice-v0 (1500 steps, seed 1), neutral and CVaR_0.25,
     the neutral one with 200 calibration rollouts at its one evaluation (its training is the same
-    without them): {"root": folder, "neutral": run folder, "cvar": run folder}, trained once per session."""
-    algo = load_algo("sac_qr")
-    root = tmp_path_factory.mktemp("risky")
-    for risk, param, calibration in [("neutral", None, 200), ("cvar", 0.25, 0)]:
-        train_in_process(algo, dict(tiny_for("sac_qr"), env="tasks.risky:RiskyChoice-v0", n_quantiles=7,
-                                    total_timesteps=1500, learning_starts=300, batch_size=64, hidden_dim=32,
-                                    eval_freq=1500, seed=1, output_dir=str(root), run_name=risk, risk=risk,
-                                    risk_param=param, calibration_episodes=calibration))
+    without them): {"root": folder, "neutral": run folder, "cvar": run folder}, trained once per session
+    (under -n, once for all workers: made_once)."""
+    def make(root):
+        algo = load_algo("sac_qr")
+        for risk, param, calibration in [("neutral", None, 200), ("cvar", 0.25, 0)]:
+            train_in_process(algo, dict(tiny_for("sac_qr"), env="tasks.risky:RiskyChoice-v0", n_quantiles=7,
+                                        total_timesteps=1500, learning_starts=300, batch_size=64, hidden_dim=32,
+                                        eval_freq=1500, seed=1, output_dir=str(root), run_name=risk, risk=risk,
+                                        risk_param=param, calibration_episodes=calibration))
+
+    root = made_once(tmp_path_factory, "risky", make)
     return {"root": root, "neutral": root / "neutral", "cvar": root / "cvar"}
+
+
+def made_once(tmp_path_factory, name: str, make) -> Path:
+    """A folder that make(folder) fills, made once per test session: under pytest-xdist (-n) the workers
+    share the session's base folder, and the first to take the lock makes it while the others wait,
+    then read it (their tests only read it)."""
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        folder = tmp_path_factory.mktemp(name)
+        make(folder)
+        return folder
+    from filelock import FileLock
+
+    shared = tmp_path_factory.getbasetemp().parent  # the same for every worker of this session
+    folder, done = shared / name, shared / f"{name}.done"
+    with FileLock(str(shared / f"{name}.lock")):
+        if not done.exists():
+            folder.mkdir()
+            make(folder)
+            done.touch()
+    return folder
 
 
 def train_in_process(module, args: dict) -> dict:
