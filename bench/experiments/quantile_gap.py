@@ -8,6 +8,8 @@ before (the same code, the same flags, made in another folder) join it from a ru
 `benchmark.sh --plot` (REUSED): their scores only, marked as reused; curves and mechanisms are
 drawn from the runs of DIR alone. Writes into --out:
 
+- runs.csv: every run of DIR, its first, final and best evaluation, score and wall time; kept in
+  docs/figures/quantile_gap/ (LADDER_RUNS), its runs join their rungs as runs made before;
 - ladder.md / ladder.csv: per rung its scores (mean of the last 5 evaluations, the sweep's score),
   rliable's IQM with its stratified bootstrap 95% CI, P(rung > sac_qr) and P(rung > sac) with theirs;
 - curves.png: the evaluation return over the steps, per rung (mean over its seeds, each seed thin);
@@ -52,6 +54,7 @@ REUSED = [
     ("fqf", "docs/figures/hopper50k_lr3e-4/runs.csv", "algo", "sac_fqf"),
 ]
 SAC_REUSED = ("docs/figures/baselines/hopper/peers.csv", "sac")  # sac.py at 3e-4, seeds 1-3 (baselines.md)
+LADDER_RUNS = "docs/figures/quantile_gap/runs.csv"  # every ladder run made before, as runs.csv below writes them
 SCALARS = [("losses/critic_loss", "critic loss"), ("values/q_mean", "mean predicted quantile"),
            ("losses/alpha", "alpha"), ("entropy", "policy entropy (from the alpha loss)"),
            ("calibration", "calibration: predicted Q - mean return"),
@@ -66,6 +69,10 @@ def reused_scores(root: Path) -> dict:
             for row in csv.DictReader(f):
                 if row[column] == agent and row["env"] == "HopperBulletEnv-v0" and row["n_quantiles"] == "7":
                     found[rung][int(row["seed"])] = float(row["score"])
+    if (root / LADDER_RUNS).exists():
+        with open(root / LADDER_RUNS) as f:
+            for row in csv.DictReader(f):
+                found[row["rung"]][int(row["seed"])] = float(row["score"])
     path, agent = SAC_REUSED
     with open(root / path) as f:
         for row in csv.DictReader(f):
@@ -148,6 +155,24 @@ def main(argv=None) -> int:
     pairs = {f"{rung},{ref}": (arrays[rung], arrays[ref]) for rung in rungs for ref in ("qr", "sac")
              if ref in arrays and rung != ref}
     poi = improvement_estimates(pairs, args.reps)
+
+    # every run made here, and those of LADDER_RUNS not made again, for the ladder's later sessions to join
+    columns = ["rung", "algo", "seed", "first_return", "final_return", "score", "best_return", "best_step", "wall_time_s"]
+    earlier = []
+    if (ROOT / LADDER_RUNS).exists():
+        with open(ROOT / LADDER_RUNS) as f:
+            earlier = [row for row in csv.DictReader(f)
+                       if int(row["seed"]) not in {r.seed for r in runs.get(row["rung"], [])}]
+    with open(out / "runs.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(columns)
+        writer.writerows([row[c] for c in columns] for row in earlier)
+        for rung, found in runs.items():
+            for r in found:
+                best = int(np.argmax(r.returns))
+                writer.writerow([rung, r.algo, r.seed, f"{r.returns[0]:.4f}", f"{r.returns[-1]:.4f}",
+                                 f"{final_score(r, LAST_EVALS):.4f}", f"{r.returns[best]:.4f}", int(r.steps[best]),
+                                 f"{r.summary.get('wall_time', float('nan')):.0f}"])
 
     header = ["rung", "what", "seeds", "scores (seed: score; * made before, reused)", "IQM [95% CI]",
               "P(rung > sac_qr) [95% CI]", "P(rung > sac) [95% CI]"]
