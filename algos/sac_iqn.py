@@ -21,7 +21,8 @@ Choices the paper leaves open, and ours (one line of why each):
   set shared by the batch; one (C, B, E) x (C, E, P) matmul per pass (docs/results/fraction-sampling.md).
   `per-row` (IQN exactly, 5.8x sac_qr's time at N = 51) and `shared` stay for comparison.
 - `--fraction-sampling fixed`: QR's (2i + 1) / (2N) in the prediction, the target and the actor: the
-  implicit network without sampled fractions, to tell its share of the gap to sac_qr from theirs.
+  implicit network without sampled fractions, to tell its share of the gap to sac_qr from theirs;
+  `--target-policy-fractions fixed` fixes only the target's and the actor's (the loss's stay sampled).
 - Both critics see the same fractions in each row: their atoms are compared like for like.
 - Sampled fractions are clamped into [eps, 1 - eps] (eps = 2^-23): torch.rand can return exactly 0.
 - Merge: psi(s, a) (the second hidden layer, width E) times phi(tau), right before the linear output
@@ -72,6 +73,9 @@ class Args(RunArgs):
     """how rows get their fractions: pool (each row its own N of a fresh stratified pool), per-row
     (each row N of its own, IQN exactly, costly), shared (one set for the whole batch), fixed (QR's
     (2i + 1) / (2N) in the prediction, the target and the actor: the implicit network without sampling)"""
+    target_policy_fractions: Literal["as-training", "fixed"] = "as-training"
+    """the target's N' and the actor's K fractions: as the loss's (--fraction-sampling), or fixed, QR's
+    (2i + 1) / (2N') and (2i + 1) / (2K), while the loss's stay sampled"""
     fraction_pool: int = 128
     """size P of the stratified pool of --fraction-sampling pool"""
     tau_sampling: str = "uniform"
@@ -119,6 +123,9 @@ def check_args(args: Args):
     if args.fraction_sampling == "fixed" and (args.tau_sampling, args.tau_sampling_target) != ("uniform", "uniform"):
         raise checks.UserError("--fraction-sampling fixed takes no --tau-sampling or --tau-sampling-target: "
                                "its fractions are (2i + 1) / (2N)")
+    if args.target_policy_fractions == "fixed" and args.tau_sampling_target != "uniform":
+        raise checks.UserError("--target-policy-fractions fixed takes no --tau-sampling-target: "
+                               "the target's fractions are (2i + 1) / (2N')")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -424,11 +431,14 @@ def train(args: Args) -> dict:
     # the same seed: clustered:K for both reads the target at the K points the critic is trained at
     target_sampler = fraction_sampler(args.tau_sampling_target, args.seed, device)
 
-    def fractions(n, sampler=None):  # (taus, index) of a fresh draw for one critic pass over a batch (--fraction-sampling)
-        return draw_fractions(args.fraction_sampling, args.batch_size, n, args.fraction_pool, device, sampler)
+    def fractions(n, sampler=None, scheme=args.fraction_sampling):  # (taus, index) of one critic pass over a batch
+        return draw_fractions(scheme, args.batch_size, n, args.fraction_pool, device, sampler)
+
+    # the target's and the actor's scheme: the loss's, or fixed (--target-policy-fractions)
+    outside_loss = "fixed" if args.target_policy_fractions == "fixed" else args.fraction_sampling
 
     def policy_fractions(n):  # the actor's: beta(tau) of a fresh draw (--risk; neutral: tau itself)
-        taus, index = fractions(n)
+        taus, index = fractions(n, scheme=outside_loss)
         return distortion(taus, args.risk, run.risk_param), index
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
 
@@ -450,7 +460,7 @@ def train(args: Args) -> dict:
         with torch.no_grad():
             next_actions, next_log_prob = actor(next_obs)
             # N' fresh fractions per row, independent of the prediction's; the same for both critics
-            next_quantiles = critic_target(next_obs, next_actions, *fractions(n_target_quantiles, target_sampler))  # (C, B, N')
+            next_quantiles = critic_target(next_obs, next_actions, *fractions(n_target_quantiles, target_sampler, outside_loss))  # (C, B, N')
             next_atoms = lower_critic_atoms(next_quantiles, next_quantiles.mean(-1))
             target = bellman_target(rewards, terminated, next_atoms, next_log_prob, alpha, args.gamma)
         taus, index = fractions(args.n_quantiles, train_sampler)

@@ -240,7 +240,7 @@ def test_equal_weights_are_the_default_loss(name):
 @pytest.mark.parametrize("name,flags", [
     ("td3_iqn", dict(fraction_sampling="per-row")), ("sac_iqn", dict(fraction_sampling="shared")),
     ("sac_iqn", dict(fraction_sampling="pool", fraction_pool=16)), ("sac_iqn", dict(fraction_sampling="fixed")),
-    ("td3_iqn", dict(fraction_sampling="fixed")),
+    ("td3_iqn", dict(fraction_sampling="fixed")), ("sac_iqn", dict(target_policy_fractions="fixed")),
     ("td3_fqf", dict(target_atom_weights="width")), ("sac_fqf", dict(target_atom_weights="width")),
 ])
 def test_flags_parse_run_and_are_recorded(name, flags, tmp_path):
@@ -288,8 +288,10 @@ def test_fixed_fractions_are_sac_qrs_bit_for_bit(name):
 
 
 @pytest.mark.parametrize("name", IQN_NAMES)
-def test_fixed_fractions_in_prediction_target_and_actor(name, tmp_path, monkeypatch):
-    """In a run with `fixed`, every pass (prediction N, target N', actor K) is at QR's fractions."""
+@pytest.mark.parametrize("sampling,outside", [("fixed", "as-training"), ("pool", "fixed")])
+def test_fixed_fractions_in_prediction_target_and_actor(name, sampling, outside, tmp_path, monkeypatch):
+    """`--fraction-sampling fixed`: every pass (prediction N, target N', actor K) at QR's fractions;
+    `--target-policy-fractions fixed`: the target's and the actor's, while the prediction's stay sampled."""
     m, qr = load_algo(name), load_algo("sac_qr")
     calls, draw = [], m.draw_fractions
 
@@ -302,10 +304,14 @@ def test_fixed_fractions_in_prediction_target_and_actor(name, tmp_path, monkeypa
     steps, starts = 60, 50
     train_in_process(m, dict(tiny_for(name), env="Pendulum-v1", total_timesteps=steps, learning_starts=starts,
                              eval_freq=steps, n_quantiles=5, n_target_quantiles=3, n_policy_quantiles=4,
-                             fraction_sampling="fixed", compile=False, output_dir=str(tmp_path), run_name="run"))
+                             fraction_sampling=sampling, target_policy_fractions=outside, compile=False,
+                             output_dir=str(tmp_path), run_name="run"))
     assert {n for _, n, *_ in calls} == {5, 3, 4}  # prediction, target, actor
     assert len(calls) >= 2 * (steps - starts)
     for scheme, n, sampler, index, taus in calls:
+        if n == 5 and sampling == "pool":  # the loss's prediction: sampled from the pool
+            assert scheme == "pool" and index is not None and not torch.equal(taus, qr.fixed_fractions(taus.numel()))
+            continue
         assert scheme == "fixed" and sampler is None and index is None
         assert torch.equal(taus, qr.fixed_fractions(n))
 
@@ -318,3 +324,6 @@ def test_fixed_fractions_refuse_a_forced_distribution(name):
     for flags in (dict(tau_sampling="beta:2,2"), dict(tau_sampling_target="clustered:3")):
         with pytest.raises(UserError, match="--fraction-sampling fixed"):
             m.check_args(m.Args(env="Pendulum-v1", fraction_sampling="fixed", **flags))
+    with pytest.raises(UserError, match="--target-policy-fractions fixed takes no --tau-sampling-target"):
+        m.check_args(m.Args(env="Pendulum-v1", target_policy_fractions="fixed", tau_sampling_target="beta:2,2"))
+    m.check_args(m.Args(env="Pendulum-v1", target_policy_fractions="fixed", tau_sampling="beta:2,2"))  # the loss's may be forced
