@@ -37,7 +37,8 @@ Choices the paper leaves open, and ours (one line of why each):
 - A time-limit end (truncated) bootstraps from the real final observation; only terminated stops it.
 - --risk: the actor's Q_beta is the mean of the critic at beta(tau) of its K fractions (as IQN);
   the loss's and the target's fractions stay U(0, 1). --tau-sampling forces the training fractions
-  only (utils/forced_fractions.py); calibration reads the critic at (2i + 1) / 200, i < 100.
+  only (utils/forced_fractions.py); calibration reads the critic at (2i + 1) / 200, i < 100 (at its
+  N fractions under --fraction-sampling fixed: between them it never learned).
 Evaluation, calibration, stochastic tasks, risk, video, W&B, resume: docs/features.md (utils/).
 """
 
@@ -368,14 +369,16 @@ class Actor(nn.Module):
 # ---------------------------------------------------------------------------------------------
 
 
-CALIBRATION_FRACTIONS = 100  # the critic's Z(s0, a0) at the fixed grid (2i + 1) / 200
+CALIBRATION_FRACTIONS = 100  # the critic's Z(s0, a0) at the fixed grid (2i + 1) / 200 (N under --fraction-sampling fixed)
 
 
 @torch.no_grad()
-def critic_distribution(critic, obs, action):
-    """The critic's Z(s, a) for one (s, a): its quantiles at the fractions (2i + 1) / 200 (of the
-    critic with the lower Q), each of probability 1/100 -> (atoms (100,), weights (100,), Q), numpy."""
-    taus = (2 * torch.arange(CALIBRATION_FRACTIONS, device=obs.device) + 1) / (2 * CALIBRATION_FRACTIONS)
+def critic_distribution(critic, obs, action, n_fractions: int = CALIBRATION_FRACTIONS):
+    """The critic's Z(s, a) for one (s, a): its quantiles at the fractions (2i + 1) / (2n) (of the
+    critic with the lower Q), each of probability 1/n -> (atoms (n,), weights (n,), Q), numpy.
+    n = 100; under --fraction-sampling fixed n = N: the critic is trained at those fractions alone,
+    and read between them it is not the distribution it learned."""
+    taus = fixed_fractions(n_fractions, obs.device)
     quantiles = critic(obs.unsqueeze(0), action.unsqueeze(0), taus)[:, 0]  # (C, 100)
     lower = quantiles.mean(-1).argmin()
     atoms = quantiles[lower].cpu().numpy()
@@ -507,7 +510,8 @@ def train(args: Args) -> dict:
     calibration_taus = (2 * torch.arange(100, device=device) + 1) / 200  # a fixed grid of fractions
 
     # a0 from the evaluated (online) actor, then the target actor, as the Bellman target follows it
-    calibrate = Calibration(run, actor, partial(critic_distribution, critic),
+    calibration_fractions = args.n_quantiles if args.fraction_sampling == "fixed" else CALIBRATION_FRACTIONS
+    calibrate = Calibration(run, actor, partial(critic_distribution, critic, n_fractions=calibration_fractions),
                             partial(target_policy, actor_target, args.policy_noise, args.noise_clip))
     obs = run.start()
     with run:  # every output is closed, and kept, however the loop ends

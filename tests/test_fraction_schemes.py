@@ -9,6 +9,7 @@ FQF's target atoms can weigh 1/N each (`equal`) or the width of their step (`wid
 
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -327,3 +328,19 @@ def test_fixed_fractions_refuse_a_forced_distribution(name):
     with pytest.raises(UserError, match="--target-policy-fractions fixed takes no --tau-sampling-target"):
         m.check_args(m.Args(env="Pendulum-v1", target_policy_fractions="fixed", tau_sampling_target="beta:2,2"))
     m.check_args(m.Args(env="Pendulum-v1", target_policy_fractions="fixed", tau_sampling="beta:2,2"))  # the loss's may be forced
+
+
+@pytest.mark.parametrize("name", IQN_NAMES)
+def test_calibration_reads_a_fixed_fraction_critic_at_its_fractions(name):
+    """Under `fixed` the calibration's Z(s0, a0) is the critic at its N training fractions (read between
+    them it is not what it learned); otherwise at the 100-point grid."""
+    m = load_algo(name)
+    torch.manual_seed(0)
+    critic = m.ImplicitQuantileCritics(3, 1, 16, 8, 8, 2)
+    obs, action = torch.randn(3), torch.randn(1)
+    atoms, weights, q = m.critic_distribution(critic, obs, action, n_fractions=7)
+    expected = critic(obs.unsqueeze(0), action.unsqueeze(0), load_algo("sac_qr").fixed_fractions(7))[:, 0]
+    lower = expected.mean(-1).argmin()
+    np.testing.assert_array_equal(atoms, expected[lower].detach().numpy())
+    assert weights.tolist() == [1 / 7] * 7 and q == pytest.approx(float(expected[lower].mean()))
+    assert len(m.critic_distribution(critic, obs, action)[0]) == 100
