@@ -32,20 +32,27 @@ def fake_run(folder, algo, seed, returns, alphas=(), entropy=None):
     return run
 
 
-def test_the_ladder_table_and_the_entropy(tmp_path):
+def test_the_ladder_table_and_the_entropy(tmp_path, monkeypatch):
     gap = load_bench("experiments.quantile_gap")
+    # the ladder's runs made before: one row here (the repository's runs.csv grows with the ladder)
+    earlier = tmp_path / "earlier.csv"
+    earlier.write_text("rung,algo,seed,first_return,final_return,score,best_return,best_step,wall_time_s\n"
+                       "iqn_fixed,sac_iqn,2,30.5,500.0,400.0,900.0,30000,1800\n")
+    monkeypatch.setattr(gap, "LADDER_RUNS", str(earlier))
     runs = tmp_path / "runs"
     # sac_qr seeds 4 and 5 made here; seeds 1-3 join from docs/figures/hopper50k_lr3e-4/runs.csv
     fake_run(runs / "qr", "sac_qr", 4, [0, 0, 100, 100, 100, 100, 100], alphas=[0.1, 0.05], entropy=-1.5)
     fake_run(runs / "qr", "sac_qr", 5, [0, 0, 200, 200, 200, 200, 200])
-    fake_run(runs / "iqn_fixed", "sac_iqn", 1, [0, 5000, 3000, 3000, 3000, 3000, 3000])  # above every sac_qr run
+    fake_run(runs / "iqn_fixed", "sac_iqn", 1, [0, 5000, 3000, 3000, 3000, 3000, 3000])
     assert gap.main([str(runs), "--out", str(tmp_path / "out"), "--reps", "50"]) == 0
     with open(tmp_path / "out" / "ladder.csv") as f:
         rows = {row["rung"]: row for row in csv.DictReader(f)}
     assert rows["qr"]["seeds"] == "5"
     assert rows["qr"]["scores (seed: score; * made before, reused)"] == "1: 922.9* 2: 1551.9* 3: 1019.1* 4: 100.0 5: 200.0"
-    assert rows["iqn_fixed"]["P(rung > sac_qr) [95% CI]"] == "1.00 [1.00, 1.00]"
-    assert rows["iqn_fixed"]["IQM [95% CI]"] == "3000.00 [3000.00, 3000.00]"
+    assert rows["iqn_fixed"]["scores (seed: score; * made before, reused)"] == "1: 3000.0 2: 400.0*"
+    with open(tmp_path / "out" / "runs.csv") as f:  # the earlier row kept, the runs made here added
+        assert [(r["rung"], r["seed"], r["score"]) for r in csv.DictReader(f)] == [
+            ("iqn_fixed", "2", "400.0"), ("iqn_fixed", "1", "3000.0000"), ("qr", "4", "100.0000"), ("qr", "5", "200.0000")]
     assert rows["sac"]["scores (seed: score; * made before, reused)"] == "1: 1235.3* 2: 1031.3* 3: 941.9*"
     for name in ("ladder.md", "curves.png", "mechanisms.png", "mechanisms.md"):
         assert (tmp_path / "out" / name).stat().st_size > 0

@@ -271,6 +271,20 @@ def budget_left(study, trials: int) -> bool:
     return TrialState.WAITING in states or done + states.count(TrialState.RUNNING) < trials
 
 
+def over_budget(study, trial, trials: int) -> bool:
+    """A new trial asked for while another worker took the last queued one (between budget_left and
+    ask): one too many. It is told FAIL, never run, with a note, and the worker stops asking."""
+    from optuna.trial import TrialState
+    if "retry_of" in trial.user_attrs:  # a queued trial: always run
+        return False
+    states = [t.state for t in study.get_trials(deepcopy=False)]
+    if sum(s in (TrialState.COMPLETE, TrialState.PRUNED, TrialState.RUNNING) for s in states) <= trials:
+        return False
+    trial.set_user_attr("why", "not run: another worker took the study's last trial meanwhile")
+    study.tell(trial, state=TrialState.FAIL)
+    return True
+
+
 def read_returns(path: Path) -> list:
     """(step, mean_return) of every evaluation written so far."""
     try:
@@ -405,6 +419,8 @@ def work(config: dict, worker: int, threads: int) -> int:
             if not budget_left(study, config["trials"]):
                 break
             trial = study.ask()
+            if over_budget(study, trial, config["trials"]):
+                break
             try:
                 outcome = run_trial(config, spec, study, trial, threads, stop)
             except Interrupted as e:
