@@ -8,8 +8,10 @@ is parametrized over the script names in ALGOS (or the TD3 / SAC / QR subsets de
     python -m pytest -q -n 2 tests   (from the repository root; without -n 2: the same tests in one process)
 """
 
+import contextlib
 import csv
 import importlib.util
+import io
 import os
 import subprocess
 import sys
@@ -19,6 +21,19 @@ from pathlib import Path
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
+
+# Under -n 2 each worker takes the next test file whenever it runs out (pytest.ini: --dist loadfile, and
+# --no-loadscope-reorder keeps this order): the longest files first, so that the two workers end
+# together instead of one waiting while the other compiles the updates (about 4 minutes cold).
+# test_risk.py makes risky_runs before test_calibration.py, which shares it, comes up.
+LONGEST_FILES_FIRST = ["test_compiled_update.py", "test_benchmark.py", "test_tune.py", "test_baselines.py",
+                       "test_end_to_end.py", "test_bullet_tasks.py", "test_evaluate.py", "test_risk.py"]
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file's own order kept
+
 if str(REPO_ROOT) not in sys.path:  # `tests.nan_env` must be importable however pytest is started
     sys.path.insert(0, str(REPO_ROOT))
 if str(REPO_ROOT / "algos") not in sys.path:  # and `tasks.risky`, as for a script, whose folder is on sys.path
@@ -37,9 +52,11 @@ TINY = dict(hidden_dim=32, batch_size=32, learning_starts=50, eval_episodes=1, n
 
 # End-to-end runs, one per (script, env), shared by all tests of tests/test_end_to_end.py.
 # Pendulum runs from the command line (E2E_CLI), 450 steps: two time-limit episode ends (at 200 and
-# 400); total_timesteps is not a multiple of eval_freq on purpose. Hopper (random steps, updates,
-# episodes ended by falls, a 3-dimensional action) runs train() in this process: the command line is
-# the Pendulum run's, and a second process would cost its start (torch, pybullet) again. All run
+# 400); total_timesteps is not a multiple of eval_freq on purpose. sac_qr's is a process of its own
+# (E2E_PROCESS); the others' go through the same main() in this process, sys.argv as a command line
+# gives it (a process costs ~5 s here before its first step: importing torch, then torch._dynamo,
+# which the first optimiser imports). Hopper (random steps, updates, episodes ended by falls, a
+# 3-dimensional action) runs train() in this process. All run
 # eagerly: compiling the update costs 20-60 s a script, and tests/test_compiled_update.py runs each
 # script's whole loop compiled against eager.
 E2E_ENVS = {
@@ -47,6 +64,7 @@ E2E_ENVS = {
     "HopperBulletEnv-v0": dict(total_timesteps=300, eval_freq=120),
 }
 E2E_CLI = {"Pendulum-v1"}
+E2E_PROCESS = "sac_qr"
 SUBPROCESS_TIMEOUT_S = 300
 
 
@@ -118,6 +136,23 @@ def _run_python(path, argv, pythonpath=()) -> subprocess.CompletedProcess:
     env["PYTHONPATH"] = os.pathsep.join([*map(str, pythonpath), str(REPO_ROOT), *filter(None, [env.get("PYTHONPATH")])])
     return subprocess.run([sys.executable, str(path), *map(str, argv)],
                           cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT_S)
+
+
+def main_in_process(name, flags: list) -> subprocess.CompletedProcess:
+    """`python algos/<name>.py *flags` as its main() runs it, in this process: sys.argv the flags, stdout
+    and stderr caught, the exit status main()'s (0 when it returns)."""
+    from utils import run as run_module
+
+    module, out, err, argv, code = load_algo(_script_name(name)), io.StringIO(), io.StringIO(), sys.argv, 0
+    sys.argv = command = [f"{_script_name(name)}.py", *map(str, flags)]
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            run_module.main(module.train, module.Args)
+    except SystemExit as e:
+        code = e.code
+    finally:
+        sys.argv = argv
+    return subprocess.CompletedProcess(command, code, out.getvalue(), err.getvalue())
 
 
 def _run_script(name, flags: list, pythonpath=()) -> subprocess.CompletedProcess:
@@ -255,7 +290,8 @@ def e2e_runs(tmp_path_factory):
             output_dir = tmp_path_factory.mktemp(f"e2e_{name}_{env_id}")
             args = dict(tiny_for(name), env=env_id, **E2E_ENVS[env_id], output_dir=str(output_dir), run_name="fixed")
             if env_id in E2E_CLI:
-                proc, result = _run_script(name, cli_flags(**args)), None
+                run_cli = _run_script if name == E2E_PROCESS else main_in_process
+                proc, result = run_cli(name, cli_flags(**args)), None
             else:
                 proc, result = None, train_in_process(load_algo(name), args)
             cache[name, env_id] = E2ERun(name, env_id, args, proc, output_dir / "fixed", result)

@@ -43,8 +43,9 @@ def test_help_lists_every_flag(algo, monkeypatch, capsys):
 
 
 def test_command_line_run(algo, e2e_runs, read_eval_csv):
-    """The Pendulum run, from the command line: exit 0, no traceback, and main()'s last line names the
-    final evaluation (eval.csv's last row) and the run folder."""
+    """The Pendulum run, from the command line (sac_qr's a process, the others' main() in this process):
+    exit 0, no traceback, and main()'s last line names the final evaluation (eval.csv's last row) and
+    the run folder."""
     e2e_run = e2e_runs(algo, "Pendulum-v1")
     assert e2e_run.proc.returncode == 0, e2e_run.proc.stderr
     assert "Traceback" not in e2e_run.proc.stderr

@@ -12,7 +12,7 @@ import re
 import pytest
 
 from tests import nan_env
-from tests.conftest import tiny_for, train_in_process
+from tests.conftest import cli_flags, main_in_process, tiny_for, train_in_process
 
 # (field, bad value, what the message names) for every method flag a script may have: a script is
 # checked on those of its Args' fields that are here
@@ -86,9 +86,11 @@ def test_every_method_flag_is_checked(algo, tiny_args):
 
 
 def test_bad_method_flag_is_one_error_line(algo, tiny_args, run_script, assert_error_exit, tmp_path):
-    """From the command line: exit status 2, one `error:` line naming the flag, no traceback, no run folder."""
-    proc = run_script(algo, **dict(tiny_args, env="Pendulum-v1", total_timesteps=60, eval_freq=60,
-                                   output_dir=str(tmp_path), n_quantiles=0))
+    """Exit status 2, one `error:` line naming the flag, no traceback, no run folder: from the command
+    line for sac_qr (a process), through the same main() in this process for the others."""
+    args = dict(tiny_args, env="Pendulum-v1", total_timesteps=60, eval_freq=60, output_dir=str(tmp_path), n_quantiles=0)
+    name = algo.__name__.removeprefix("algos_")
+    proc = run_script(algo, **args) if name == "sac_qr" else main_in_process(name, cli_flags(**args))
     line = assert_error_exit(proc, code=2)
     assert "--n-quantiles must be at least 1" in line, line
     assert not any(tmp_path.iterdir()), "a rejected run must not leave a run folder"

@@ -37,6 +37,26 @@ def tiny_runs(tmp_path_factory):
     return get
 
 
+@pytest.fixture
+def evaluate_here(capsys):
+    """evaluate_here(*argv): algos/evaluate.py's main(argv) in this process, as a CompletedProcess (its
+    return value the exit status). The checks of what evaluate computes and refuses need no process of
+    their own (each costs the ~3 s of importing torch); one run, a refusal and the video stay real ones."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("evaluate_in_process", REPO_ROOT / "algos" / "evaluate.py")
+    evaluate = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(evaluate)
+
+    def run(*argv):
+        capsys.readouterr()
+        code = evaluate.main([str(a) for a in argv])
+        out, err = capsys.readouterr()
+        return subprocess.CompletedProcess(["evaluate.py", *argv], code, out, err)
+
+    return run
+
+
 def summary(proc):
     assert proc.returncode == 0, proc.stderr
     match = SUMMARY.search(proc.stdout)
@@ -45,25 +65,26 @@ def summary(proc):
 
 
 @pytest.mark.parametrize("name", ALGOS)
-def test_final_model_reproduces_last_evaluation(name, tiny_runs, run_evaluate, read_eval_csv):
+def test_final_model_reproduces_last_evaluation(name, tiny_runs, run_evaluate, evaluate_here, read_eval_csv):
     run_dir = tiny_runs(name)
     _, rows = read_eval_csv(run_dir / "eval.csv")
     assert len(rows) == 1  # only then is the last evaluation the first one, which the default seed replays
-    episodes, mean, std = summary(run_evaluate(run_dir, "--episodes", ONE_EVAL["eval_episodes"]))
+    evaluate = run_evaluate if name == "sac_qr" else evaluate_here  # sac_qr's from the command line
+    episodes, mean, std = summary(evaluate(run_dir, "--episodes", ONE_EVAL["eval_episodes"]))
     assert episodes == ONE_EVAL["eval_episodes"]
     # eval.csv holds 4 decimals
     assert mean == pytest.approx(float(rows[-1][1]), abs=2e-4)
     assert std == pytest.approx(float(rows[-1][2]), abs=2e-4)
 
 
-def test_model_file_path_and_seed(tiny_runs, run_evaluate, read_eval_csv):
+def test_model_file_path_and_seed(tiny_runs, evaluate_here, read_eval_csv):
     run_dir = tiny_runs("sac_qr")
     _, rows = read_eval_csv(run_dir / "eval.csv")
     seed = json.loads((run_dir / "config.json").read_text())["seed"]
-    _, by_file, _ = summary(run_evaluate(run_dir / "model.pt", "--episodes", 2, "--seed", seed))
+    _, by_file, _ = summary(evaluate_here(run_dir / "model.pt", "--episodes", 2, "--seed", seed))
     assert by_file == pytest.approx(float(rows[-1][1]), abs=2e-4)
     # another seed starts the pendulum elsewhere: the seed reaches the environment
-    _, other, _ = summary(run_evaluate(run_dir, "--episodes", 2, "--seed", seed + 1))
+    _, other, _ = summary(evaluate_here(run_dir, "--episodes", 2, "--seed", seed + 1))
     assert other != pytest.approx(by_file, abs=1e-2)
 
 
@@ -93,27 +114,27 @@ def test_missing_run(run_evaluate, assert_error_exit, tmp_path):
     assert "no model.pt" in assert_error_exit(run_evaluate(tmp_path), 2)
 
 
-def test_corrupt_model(run_evaluate, assert_error_exit, tiny_runs, tmp_path):
+def test_corrupt_model(evaluate_here, assert_error_exit, tiny_runs, tmp_path):
     truncated = tmp_path / "model.pt"
     truncated.write_bytes((tiny_runs("sac_qr") / "model.pt").read_bytes()[:200])
-    assert "cannot load" in assert_error_exit(run_evaluate(truncated), 2)
+    assert "cannot load" in assert_error_exit(evaluate_here(truncated), 2)
     garbage = tmp_path / "garbage.pt"
     garbage.write_text("not a model\n")
-    assert "cannot load" in assert_error_exit(run_evaluate(garbage), 2)
+    assert "cannot load" in assert_error_exit(evaluate_here(garbage), 2)
 
 
-def test_unknown_algorithm_and_foreign_file(run_evaluate, assert_error_exit, tiny_runs, tmp_path):
+def test_unknown_algorithm_and_foreign_file(evaluate_here, assert_error_exit, tiny_runs, tmp_path):
     model = torch.load(tiny_runs("sac_qr") / "model.pt", map_location="cpu", weights_only=True)
     for algo in ["ppo", "../tests/conftest"]:
         torch.save(dict(model, algo=algo), tmp_path / "model.pt")
-        assert "unknown algorithm" in assert_error_exit(run_evaluate(tmp_path / "model.pt"), 2)
+        assert "unknown algorithm" in assert_error_exit(evaluate_here(tmp_path / "model.pt"), 2)
     torch.save({"weights": torch.zeros(3)}, tmp_path / "model.pt")
-    assert "not a model.pt" in assert_error_exit(run_evaluate(tmp_path / "model.pt"), 2)
+    assert "not a model.pt" in assert_error_exit(evaluate_here(tmp_path / "model.pt"), 2)
 
 
 @pytest.mark.parametrize("episodes", ["0", "-1", "two"])
-def test_bad_episodes(episodes, run_evaluate, assert_error_exit, tiny_runs):
-    assert "--episodes" in assert_error_exit(run_evaluate(tiny_runs("sac_qr"), "--episodes", episodes), 2)
+def test_bad_episodes(episodes, evaluate_here, assert_error_exit, tiny_runs):
+    assert "--episodes" in assert_error_exit(evaluate_here(tiny_runs("sac_qr"), "--episodes", episodes), 2)
 
 
 def test_loaded_by_path_it_finds_what_the_scripts_import(tmp_path):
