@@ -292,11 +292,11 @@ def test_slurm_manifest_of_a_baseline_runs_it_without_n(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------
-# A tiny real sweep, interrupted and run again: td3_qr x 1 env x 2 N x 2 seeds, and the expected-value
-# sac once per seed (6 runs, each a process)
+# A tiny real sweep, interrupted and run again: 2 algorithms x 1 env x 2 N x 2 seeds, and the
+# expected-value sac once per seed (10 runs, each a process; --plot's tests below read all three agents)
 # ---------------------------------------------------------------------------------------------
 
-SWEEP_ALGOS, SWEEP_NS, SWEEP_SEEDS = ["td3_qr", "sac"], [7, 51], [1, 2]
+SWEEP_ALGOS, SWEEP_NS, SWEEP_SEEDS = ["td3_qr", "sac_qr", "sac"], [7, 51], [1, 2]
 SWEEP_GROUPS = [(a, n) for a in SWEEP_ALGOS for n in ([None] if a in BASELINES else SWEEP_NS)]  # (algo, N)
 SWEEP_RUNS = [run_name(ENV, a, n, s) for a, n in SWEEP_GROUPS for s in SWEEP_SEEDS]
 
