@@ -11,9 +11,10 @@ import pytest
 from tests.conftest import load_bench
 
 
-def fake_run(folder, algo, seed, returns, alphas=(), entropy=None):
+def fake_run(folder, algo, seed, returns, alphas=(), entropy=None, calibration=None):
     """A finished run folder: config.json, eval.csv, summary.json, and TensorBoard scalars: the alpha
-    and the alpha loss SAC logs for a policy of the given entropy, -log(alpha) (-entropy - dim(A))."""
+    and the alpha loss SAC logs for a policy of the given entropy, -log(alpha) (-entropy - dim(A));
+    calibration: a calibration.csv whose mean_error is that at steps 45000 and 50000."""
     from torch.utils.tensorboard import SummaryWriter
 
     run = folder / f"HopperBulletEnv-v0__{algo}__N7__s{seed}"
@@ -28,6 +29,8 @@ def fake_run(folder, algo, seed, returns, alphas=(), entropy=None):
             step = 41_000 + 100 * k
             writer.add_scalar("losses/alpha", alpha, step)
             writer.add_scalar("losses/alpha_loss", -math.log(alpha) * (-entropy - 3), step)
+    if calibration is not None:
+        (run / "calibration.csv").write_text(f"step,w1,mean_error\n45000,1,{calibration}\n50000,1,{calibration}\n")
     (run / "summary.json").write_text("{}")
     return run
 
@@ -41,9 +44,11 @@ def test_the_ladder_table_and_the_entropy(tmp_path, monkeypatch):
     monkeypatch.setattr(gap, "LADDER_RUNS", str(earlier))
     runs = tmp_path / "runs"
     # sac_qr seeds 4 and 5 made here; seeds 1-3 join from docs/figures/hopper50k_lr3e-4/runs.csv
-    fake_run(runs / "qr", "sac_qr", 4, [0, 0, 100, 100, 100, 100, 100], alphas=[0.1, 0.05], entropy=-1.5)
+    fake_run(runs / "qr", "sac_qr", 4, [0, 0, 100, 100, 100, 100, 100], alphas=[0.1, 0.05], entropy=-1.5,
+             calibration=-12.5)
     fake_run(runs / "qr", "sac_qr", 5, [0, 0, 200, 200, 200, 200, 200])
-    fake_run(runs / "iqn_fixed", "sac_iqn", 1, [0, 5000, 3000, 3000, 3000, 3000, 3000])
+    # seed 1 of iqn_fixed is a run whose calibration read the critic off its fractions: left out
+    fake_run(runs / "iqn_fixed", "sac_iqn", 1, [0, 5000, 3000, 3000, 3000, 3000, 3000], calibration=-99.0)
     assert gap.main([str(runs), "--out", str(tmp_path / "out"), "--reps", "50"]) == 0
     with open(tmp_path / "out" / "ladder.csv") as f:
         rows = {row["rung"]: row for row in csv.DictReader(f)}
@@ -59,4 +64,7 @@ def test_the_ladder_table_and_the_entropy(tmp_path, monkeypatch):
     entropy = gap.scalars(runs / "qr" / "HopperBulletEnv-v0__sac_qr__N7__s4")["entropy"]
     assert entropy[0].tolist() == [41_000, 41_100]
     np.testing.assert_allclose(entropy[1], [-1.5, -1.5], rtol=1e-5)  # float32 in the event file
-    assert "-1.5" in (tmp_path / "out" / "mechanisms.md").read_text()
+    mechanisms = (tmp_path / "out" / "mechanisms.md").read_text()
+    assert "-1.5" in mechanisms and "-12.5" in mechanisms and "-99" not in mechanisms
+    # per run, each 10k window from 10k to 50k: the alpha at 41000 and 41100 in the last only
+    assert "| qr seed 4 |  |  | nan nan nan 0.075 | nan nan nan -12.5 |" in mechanisms, mechanisms

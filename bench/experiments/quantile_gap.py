@@ -55,6 +55,12 @@ REUSED = [
 ]
 SAC_REUSED = ("docs/figures/baselines/hopper/peers.csv", "sac")  # sac.py at 3e-4, seeds 1-3 (baselines.md)
 LADDER_RUNS = "docs/figures/quantile_gap/runs.csv"  # every ladder run made before, as runs.csv below writes them
+# Runs whose calibration.csv read the critic at the 100-point grid, where under --fraction-sampling fixed
+# it never trained (made before b39ca7b, which reads such a critic at its N fractions): left out of the
+# calibration column and line, their training and eval.csv unaffected
+OFF_FRACTION_CALIBRATION = {("iqn_fixed", 1), ("iqn_fixed", 2), ("iqn_fixed", 3)}
+WINDOWS = [(10_000, 20_000), (20_000, 30_000), (30_000, 40_000), (40_000, 50_000)]  # the per-run table's
+PER_RUN = ["losses/critic_loss", "values/q_mean", "losses/alpha", "calibration"]
 SCALARS = [("losses/critic_loss", "critic loss"), ("values/q_mean", "mean predicted quantile"),
            ("losses/alpha", "alpha"), ("entropy", "policy entropy (from the alpha loss)"),
            ("calibration", "calibration: predicted Q - mean return"),
@@ -207,6 +213,10 @@ def main(argv=None) -> int:
     plt.close(fig)
 
     logged = {rung: [scalars(r.path) for r in found] for rung, found in runs.items()}
+    for rung, found in runs.items():
+        for r, run in zip(found, logged[rung]):
+            if (rung, r.seed) in OFF_FRACTION_CALIBRATION:
+                run.pop("calibration", None)
     fig, axes = plt.subplots(2, 3, figsize=(14, 7.5))
     for ax, (tag, label) in zip(axes.flat, SCALARS):
         for rung, per_run in logged.items():
@@ -235,8 +245,24 @@ def main(argv=None) -> int:
         mech_rows.append([rung, str(len(per_run))] + cells)
     lines = ["| " + " | ".join(mech_header) + " |", "|" + "---|" * len(mech_header)] + \
         ["| " + " | ".join(r) + " |" for r in mech_rows]
-    (out / "mechanisms.md").write_text("Each the mean over steps 40001-50000, then over the rung's runs made here.\n\n"
-                                       + "\n".join(lines) + "\n")
+    labels = dict(SCALARS)
+    run_header = ["run"] + [labels[tag] for tag in PER_RUN]
+    run_rows = []
+    for rung, found in runs.items():
+        for r, run in zip(found, logged[rung]):
+            cells = []
+            for tag in PER_RUN:
+                steps, values = run.get(tag, (np.array([]), np.array([])))
+                means = [values[(steps > lo) & (steps <= hi)].mean() if ((steps > lo) & (steps <= hi)).any() else np.nan
+                         for lo, hi in WINDOWS]
+                cells.append(" ".join(f"{m:.3g}" for m in means) if len(steps) else "")
+            run_rows.append([f"{rung} seed {r.seed}"] + cells)
+    run_lines = ["| " + " | ".join(run_header) + " |", "|" + "---|" * len(run_header)] + \
+        ["| " + " | ".join(r) + " |" for r in run_rows]
+    (out / "mechanisms.md").write_text(
+        "Each the mean over steps 40001-50000, then over the rung's runs made here (calibration: not the runs of "
+        "OFF_FRACTION_CALIBRATION, read off their critic's fractions).\n\n" + "\n".join(lines) + "\n\n"
+        "Per run, the mean over each 10k steps from 10k to 50k:\n\n" + "\n".join(run_lines) + "\n")
     print("\n".join(lines))
     return 0
 
