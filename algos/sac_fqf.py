@@ -32,6 +32,8 @@ Choices the paper leaves open, and ours (one line of why each):
   paper's 3136 is the Atari conv-feature size), phi(tau) = ReLU(W cos(pi i tau) + b), i < 64,
   merged by a Hadamard product right before the last layer (E -> 1): only the embedding and that
   layer run per fraction, four times per update (target, loss, inner fractions, actor): FQF's cost.
+  `--merge-hidden-dim H`: IQN's own order instead, a ReLU layer of H units between the merge and
+  the output (B x N x E x H more multiply-adds a pass), to tell what the merge's place costs.
 - Hidden width 256 (the paper's 265: a typo); one learning rate (paper: 5e-4) for critic, actor and
   entropy coefficient, as SB3; updates every step, polyak 0.005, log std in [-20, 2]: SB3's SAC;
   the FPN: RMSprop (alpha 0.95, eps 1e-5, lr 5e-6), the paper's (torch adds eps outside the root).
@@ -87,6 +89,8 @@ class Args(RunArgs):
     """width E of the critic's second hidden layer, of the fraction embedding and of their product"""
     n_cosines: int = 64
     """cosines cos(pi * i * tau), i = 0..n_cosines-1, that embed a fraction"""
+    merge_hidden_dim: int = 0
+    """0: the linear output right after the Hadamard merge; H > 0: a ReLU layer of H units between merge and output, as IQN's own network"""
     n_critics: int = 2
     """number of critics (the paper uses 2)"""
     kappa: float = 1.0
@@ -106,7 +110,7 @@ def check_args(args: Args):
     """The method's flags (utils.run checks the rest)."""
     checks.at_least_one(args, "n_quantiles", "buffer_size", "batch_size", "hidden_dim", "n_critics", "embedding_dim",
                         "n_cosines")
-    checks.not_negative(args, "learning_starts", "alpha", "entropy_coef")
+    checks.not_negative(args, "learning_starts", "alpha", "entropy_coef", "merge_hidden_dim")
     checks.positive(args, "learning_rate", "kappa", "fpn_learning_rate")
     checks.check_discount(args)
 
@@ -296,9 +300,11 @@ class ImplicitQuantileCritics(nn.Module):
         psi_c(s, a) = tanh(L2_c(tanh(L1_c([s, a]))))            (C, B, E): state-action features
         phi_c(tau)  = ReLU(W_c cos(pi i tau) + b_c)             (C, B, K, E): fraction embedding
         F^-1_c(s, a, tau) = w_c . (psi_c(s, a) * phi_c(tau)) + b_c
+        F^-1_c(s, a, tau) = w_c . ReLU(V_c (psi_c(s, a) * phi_c(tau)) + v_c) + b_c    with merge_hidden_dim H > 0
     """
 
-    def __init__(self, obs_dim, act_dim, hidden_dim, embedding_dim, n_cosines, n_critics, activation=nn.Tanh):
+    def __init__(self, obs_dim, act_dim, hidden_dim, embedding_dim, n_cosines, n_critics, activation=nn.Tanh,
+                 merge_hidden_dim=0):
         super().__init__()
         self.n_critics, self.n_cosines = n_critics, n_cosines
         self.features = nn.Sequential(
@@ -308,7 +314,9 @@ class ImplicitQuantileCritics(nn.Module):
             activation(),
         )
         self.fraction_embedding = nn.Sequential(EnsembleLinear(n_critics, n_cosines, embedding_dim), nn.ReLU(inplace=True))
-        self.out = EnsembleLinear(n_critics, embedding_dim, 1)
+        self.after_merge = (nn.Sequential(EnsembleLinear(n_critics, embedding_dim, merge_hidden_dim), nn.ReLU())
+                            if merge_hidden_dim else None)
+        self.out = EnsembleLinear(n_critics, merge_hidden_dim or embedding_dim, 1)
 
     def state_action_features(self, obs, action):
         """psi_c(s, a) of every critic: (B, obs), (B, act) -> (C, B, E)."""
@@ -323,9 +331,21 @@ class ImplicitQuantileCritics(nn.Module):
 
         features psi (C, B, E), embedding phi (C, B, K, E) -> (C, B, K).
         """
+        if self.after_merge is not None:
+            return self.through_hidden(features.unsqueeze(2) * embedding)
         scaled = features * self.out.weight.transpose(1, 2)  # (C, B, E) * (C, 1, E)
         # a product and a sum, not einsum: its B x C matrix-vector products (bmm) took 1.4x as long
         return (embedding * scaled.unsqueeze(2)).sum(-1) + self.out.bias
+
+    def through_hidden(self, merged):
+        """The merge's layer and the output, merge_hidden_dim > 0:
+
+            F^-1_c[b, k] = w_c . ReLU(V_c m_c[b, k] + v_c) + b_c,   m_c[b, k] = psi_c[b] * phi_c[b, k]
+
+        merged m (C, B, K, E) -> (C, B, K): B x K x E x H multiply-adds per critic.
+        """
+        members, rows, k, width = merged.shape
+        return self.out(self.after_merge(merged.reshape(members, rows * k, width))).view(members, rows, k)
 
     def forward(self, features, taus):
         """F^-1_c(s, a, tau) at K fractions per row: features (C, B, E), taus (C, B, K) -> (C, B, K).
@@ -421,8 +441,8 @@ def train(args: Args) -> dict:
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     actor = Actor(obs_dim, act_dim, args.hidden_dim).to(device)
     critic_dims = (obs_dim, act_dim, args.hidden_dim, args.embedding_dim, args.n_cosines, args.n_critics)
-    critic = ImplicitQuantileCritics(*critic_dims).to(device)
-    critic_target = ImplicitQuantileCritics(*critic_dims).to(device)
+    critic = ImplicitQuantileCritics(*critic_dims, merge_hidden_dim=args.merge_hidden_dim).to(device)
+    critic_target = ImplicitQuantileCritics(*critic_dims, merge_hidden_dim=args.merge_hidden_dim).to(device)
     critic_target.load_state_dict(critic.state_dict())
     critic_target.requires_grad_(False)
     capturable = args.compile and device.type == "cuda"  # optimiser state on the GPU, for the CUDA graphs
@@ -439,7 +459,8 @@ def train(args: Args) -> dict:
                                  critic_opt=critic_opt, rb=rb, alpha_opt=alpha_opt,
                                  fpn=fpn, fpn_opt=fpn_opt), log_alpha=log_alpha)
     run.model = dict(hidden_dim=args.hidden_dim, n_quantiles=args.n_quantiles, n_critics=args.n_critics,
-                     embedding_dim=args.embedding_dim, n_cosines=args.n_cosines, actor=actor, critic=critic, fpn=fpn)  # model.pt: what algos/evaluate.py rebuilds them from
+                     embedding_dim=args.embedding_dim, n_cosines=args.n_cosines,
+                     merge_hidden_dim=args.merge_hidden_dim, actor=actor, critic=critic, fpn=fpn)  # model.pt: what algos/evaluate.py rebuilds them from
     writer, nonfinite, risk_param = run.writer, run.nonfinite, run.risk_param
 
     # The update: three plain functions of the method, compiled whole under --compile (on a GPU each

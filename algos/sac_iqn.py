@@ -26,7 +26,10 @@ Choices the paper leaves open, and ours (one line of why each):
 - Both critics see the same fractions in each row: their atoms are compared like for like.
 - Sampled fractions are clamped into [eps, 1 - eps] (eps = 2^-23): torch.rand can return exactly 0.
 - Merge: psi(s, a) (the second hidden layer, width E) times phi(tau), right before the linear output
-  (E -> 1; IQN merges one layer earlier): no hidden layer runs B x N times.
+  (E -> 1; IQN merges one layer earlier): no hidden layer runs B x N times. At fixed fractions this
+  critic is sac_qr's output layer factored, W_i = w * phi(tau_i) with one shared bias.
+  `--merge-hidden-dim H`: IQN's own order instead, a ReLU layer of H units between the merge and
+  the output (B x N x E x H more multiply-adds a pass), to tell what the merge's place costs.
 - E = 256 = the hidden width: the paper's 3136 is the Atari conv-feature size (7 x 7 x 64).
 - Fraction embedding phi_c(tau) = ReLU(W_c cos(pi i tau) + b_c), i = 0..63, one per critic, as IQN.
 - Hidden width 256 (the paper's 265: a typo); one learning rate (paper: 6e-4) for critic, actor and
@@ -102,6 +105,8 @@ class Args(RunArgs):
     """width E of the critic's state-action features (its second hidden layer) and fraction embedding"""
     n_cosines: int = 64
     """number of cosines cos(pi i tau), i = 0..n-1, the fraction embedding starts from"""
+    merge_hidden_dim: int = 0
+    """0: the linear output right after the Hadamard merge; H > 0: a ReLU layer of H units between merge and output, as IQN's own network"""
     n_critics: int = 2
     """number of critics (the paper uses 2)"""
     kappa: float = 1.0
@@ -116,7 +121,8 @@ def check_args(args: Args):
     """The method's flags (utils.run checks the rest)."""
     checks.at_least_one(args, "n_quantiles", "buffer_size", "batch_size", "hidden_dim", "n_critics", "embedding_dim",
                         "n_cosines", "fraction_pool")
-    checks.not_negative(args, "learning_starts", "alpha", "n_target_quantiles", "n_policy_quantiles")
+    checks.not_negative(args, "learning_starts", "alpha", "n_target_quantiles", "n_policy_quantiles",
+                        "merge_hidden_dim")
     checks.positive(args, "learning_rate", "kappa")
     checks.check_discount(args)
     parse_tau_sampling(args.tau_sampling)
@@ -287,9 +293,11 @@ class ImplicitQuantileCritics(nn.Module):
         psi_c(s, a) = act(L2_c(act(L1_c([s, a]))))                 state-action features, width E
         phi_c(tau)  = ReLU(W_c cos(pi i tau) + b_c), i = 0..63     fraction embedding (64 cosines), width E
         Z_c(s, a, tau) = w_c . (psi_c(s, a) * phi_c(tau)) + b_c     Hadamard merge, linear output
+        Z_c(s, a, tau) = w_c . ReLU(V_c (psi_c(s, a) * phi_c(tau)) + v_c) + b_c    with merge_hidden_dim H > 0
     """
 
-    def __init__(self, obs_dim, act_dim, hidden_dim, embedding_dim, n_cosines, n_critics, activation=nn.Tanh):
+    def __init__(self, obs_dim, act_dim, hidden_dim, embedding_dim, n_cosines, n_critics, activation=nn.Tanh,
+                 merge_hidden_dim=0):
         super().__init__()
         self.n_critics, self.n_cosines = n_critics, n_cosines
         self.features = nn.Sequential(
@@ -299,7 +307,9 @@ class ImplicitQuantileCritics(nn.Module):
             activation(),
         )
         self.fraction_embedding = nn.Sequential(EnsembleLinear(n_critics, n_cosines, embedding_dim), nn.ReLU())
-        self.out = EnsembleLinear(n_critics, embedding_dim, 1)
+        self.after_merge = (nn.Sequential(EnsembleLinear(n_critics, embedding_dim, merge_hidden_dim), nn.ReLU())
+                            if merge_hidden_dim else None)
+        self.out = EnsembleLinear(n_critics, merge_hidden_dim or embedding_dim, 1)
 
     def merge(self, features, embedding):
         """Hadamard merge and output layer, for fractions shared by the rows, in one batched matmul:
@@ -307,8 +317,10 @@ class ImplicitQuantileCritics(nn.Module):
             Z_c[b, n] = sum_e w_c[e] * psi_c[b, e] * phi_c[n, e] + b_c  =  ((psi_c * w_c) @ phi_c^T)[b, n] + b_c
 
         features psi (C, B, E), embedding phi (C, N, E) -> (C, B, N). The (C, B, N, E) product is
-        never formed: the cost is that of one (C, B, E) x (C, E, N) matmul.
+        never formed: the cost is that of one (C, B, E) x (C, E, N) matmul (but for merge_hidden_dim).
         """
+        if self.after_merge is not None:
+            return self.through_hidden(features.unsqueeze(2) * embedding.unsqueeze(1))
         scaled = features * self.out.weight.transpose(1, 2)  # (C, B, E) * (C, 1, E)
         return torch.baddbmm(self.out.bias, scaled, embedding.transpose(1, 2))
 
@@ -319,27 +331,43 @@ class ImplicitQuantileCritics(nn.Module):
 
         features psi (C, B, E), embedding phi (C, B, N, E) -> (C, B, N).
         """
+        if self.after_merge is not None:
+            return self.through_hidden(features.unsqueeze(2) * embedding)
         scaled = features * self.out.weight.transpose(1, 2)  # (C, B, E) * (C, 1, E)
         return (embedding * scaled.unsqueeze(2)).sum(-1) + self.out.bias
+
+    def through_hidden(self, merged):
+        """The merge's layer and the output, merge_hidden_dim > 0:
+
+            Z_c[b, n] = w_c . ReLU(V_c m_c[b, n] + v_c) + b_c,   m_c[b, n] = psi_c[b] * phi_c[(b,) n]
+
+        merged m (C, B, N, E) -> (C, B, N): B x N x E x H multiply-adds per critic.
+        """
+        members, rows, n, width = merged.shape
+        return self.out(self.after_merge(merged.reshape(members, rows * n, width))).view(members, rows, n)
 
     def forward(self, obs, action, taus, index=None):
         """Z_c(s_b, a_b, tau) of every critic c and row b: obs (B, S), action (B, A) -> (C, B, N) at
 
             taus (N,)                           shared by all rows;
             taus (P,), index (B, N) into taus   row b at taus[index[b]]: Z at all P fractions is one
-                                                matmul, of which each row keeps its N;
+                                                matmul, of which each row keeps its N (with
+                                                merge_hidden_dim: each row's N embeddings, gathered);
             taus (B, N)                         each row its own (B x N embeddings).
         """
         x = torch.cat([obs, action], dim=-1)
-        features = self.features(x.expand(self.n_critics, *x.shape))  # (C, B, E)
+        members = self.out.weight.shape[0]  # C, or fewer in a frozen_view(members=...)
+        features = self.features(x.expand(members, *x.shape))  # (C, B, E)
         cosines = cosine_features(taus, self.n_cosines)  # (N, n_cosines) or (B, N, n_cosines)
         if taus.dim() == 2:
             flat = cosines.flatten(0, 1)  # (B * N, n_cosines)
-            embedding = self.fraction_embedding(flat.expand(self.n_critics, *flat.shape))  # (C, B * N, E)
+            embedding = self.fraction_embedding(flat.expand(members, *flat.shape))  # (C, B * N, E)
             return self.merge_per_row(features, embedding.unflatten(1, taus.shape))
-        embedding = self.fraction_embedding(cosines.expand(self.n_critics, *cosines.shape))  # (C, N, E)
+        embedding = self.fraction_embedding(cosines.expand(members, *cosines.shape))  # (C, N, E)
+        if index is not None and self.after_merge is not None:  # the hidden layer at each row's N, not all P
+            return self.merge_per_row(features, embedding[:, index])  # (C, B, N, E) gathered
         quantiles = self.merge(features, embedding)  # (C, B, N), or (C, B, P) at a pool
-        return quantiles if index is None else quantiles.gather(-1, index.expand(self.n_critics, *index.shape))
+        return quantiles if index is None else quantiles.gather(-1, index.expand(members, *index.shape))
 
 
 class Actor(nn.Module):
@@ -415,9 +443,9 @@ def train(args: Args) -> dict:
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     actor = Actor(obs_dim, act_dim, args.hidden_dim).to(device)
     critic = ImplicitQuantileCritics(obs_dim, act_dim, args.hidden_dim, args.embedding_dim, args.n_cosines,
-                                     args.n_critics).to(device)
+                                     args.n_critics, merge_hidden_dim=args.merge_hidden_dim).to(device)
     critic_target = ImplicitQuantileCritics(obs_dim, act_dim, args.hidden_dim, args.embedding_dim, args.n_cosines,
-                                            args.n_critics).to(device)
+                                            args.n_critics, merge_hidden_dim=args.merge_hidden_dim).to(device)
     critic_target.load_state_dict(critic.state_dict())
     critic_target.requires_grad_(False)
     capturable = args.compile and device.type == "cuda"  # optimiser state on the GPU, for the CUDA graphs
@@ -448,7 +476,8 @@ def train(args: Args) -> dict:
     start_step = run.resume(dict(actor=actor, critic=critic, critic_target=critic_target, actor_opt=actor_opt,
                                  critic_opt=critic_opt, rb=rb, alpha_opt=alpha_opt), log_alpha=log_alpha)
     run.model = dict(hidden_dim=args.hidden_dim, n_quantiles=args.n_quantiles, n_critics=args.n_critics,
-                     embedding_dim=args.embedding_dim, n_cosines=args.n_cosines, actor=actor, critic=critic)  # model.pt: what algos/evaluate.py rebuilds them from
+                     embedding_dim=args.embedding_dim, n_cosines=args.n_cosines,
+                     merge_hidden_dim=args.merge_hidden_dim, actor=actor, critic=critic)  # model.pt: what algos/evaluate.py rebuilds them from
     writer, nonfinite = run.writer, run.nonfinite
 
     # The update: three plain functions of the method, compiled whole under --compile (on a GPU each

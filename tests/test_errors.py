@@ -40,6 +40,7 @@ METHOD_FLAGS = [
     # IQN and FQF
     ("embedding_dim", 0, "--embedding-dim must be at least 1"),
     ("n_cosines", 0, "--n-cosines must be at least 1"),
+    ("merge_hidden_dim", -1, "--merge-hidden-dim must not be negative"),
     # IQN
     ("fraction_pool", 0, "--fraction-pool must be at least 1"),
     ("n_target_quantiles", -1, "--n-target-quantiles must not be negative"),
@@ -57,9 +58,9 @@ EXPECTED = {
     "td3": {"policy_delay", "exploration_noise", "policy_noise", "noise_clip"},
     "sac": {"alpha"},
     "qr": set(),
-    "iqn": {"embedding_dim", "n_cosines", "fraction_pool", "n_target_quantiles", "n_policy_quantiles",
+    "iqn": {"embedding_dim", "n_cosines", "merge_hidden_dim", "fraction_pool", "n_target_quantiles", "n_policy_quantiles",
             "tau_sampling", "tau_sampling_target"},
-    "fqf": {"embedding_dim", "n_cosines", "fpn_learning_rate", "entropy_coef"},
+    "fqf": {"embedding_dim", "n_cosines", "merge_hidden_dim", "fpn_learning_rate", "entropy_coef"},
 }
 
 

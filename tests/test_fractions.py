@@ -323,3 +323,60 @@ def test_fqf_critic_is_its_formula_compiled_or_not(name):
         results.append([out.detach()] + [p.grad.clone() for p in critic.parameters()])
     for compiled, eager in zip(results[1], results[0]):
         torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", IQN_NAMES + FQF_NAMES)
+def test_merge_hidden_layer_is_its_formula(name):
+    """--merge-hidden-dim H: Z_c(s, a, tau) = w_c . ReLU(V_c (psi_c(s, a) * phi_c(tau)) + v_c) + b_c,
+    written out per critic with nn.functional, at fractions of each row's own; the IQN critic also at
+    fractions shared by the rows and at a pool with each row's index, which give the same values as
+    the rows' own fractions. Without the flag the critic has no such layer (H = 0: nothing added)."""
+    m = load_algo(name)
+    torch.manual_seed(0)
+    dims = dict(obs_dim=3, act_dim=2, hidden_dim=8, embedding_dim=6, n_cosines=5, n_critics=2)
+    assert m.ImplicitQuantileCritics(**dims).after_merge is None
+    critic = m.ImplicitQuantileCritics(**dims, merge_hidden_dim=4)
+    obs, action = torch.randn(5, 3), torch.randn(5, 2)
+
+    def by_hand(taus):  # taus (C, B, K) -> (C, B, K)
+        out = []
+        for c in range(2):
+            psi = torch.tanh(torch.tanh(torch.cat([obs, action], -1) @ critic.features[0].weight[c]
+                                        + critic.features[0].bias[c]) @ critic.features[2].weight[c] + critic.features[2].bias[c])
+            phi = torch.relu(m.cosine_features(taus[c], 5) @ critic.fraction_embedding[0].weight[c]
+                             + critic.fraction_embedding[0].bias[c])  # (B, K, E)
+            hidden = torch.relu((psi.unsqueeze(1) * phi) @ critic.after_merge[0].weight[c] + critic.after_merge[0].bias[c])
+            out.append(hidden @ critic.out.weight[c][:, 0] + critic.out.bias[c, 0, 0])
+        return torch.stack(out)
+
+    rows = torch.rand(5, 7)
+    if name in FQF_NAMES:
+        taus = rows.expand(2, 5, 7)
+        out = critic(critic.state_action_features(obs, action), taus)
+        torch.testing.assert_close(out, by_hand(taus))
+        out.sum().backward()  # the layer learns: the loss reaches its weights
+        assert critic.after_merge[0].weight.grad.abs().sum() > 0
+        return
+    torch.testing.assert_close(critic(obs, action, rows), by_hand(rows.expand(2, 5, 7)))  # each row its own
+    shared = torch.rand(7)
+    torch.testing.assert_close(critic(obs, action, shared), by_hand(shared.expand(2, 5, 7)))
+    pool, index = torch.rand(16), torch.randint(0, 16, (5, 7))
+    torch.testing.assert_close(critic(obs, action, pool, index), by_hand(pool[index].expand(2, 5, 7)))
+
+
+@pytest.mark.parametrize("name", IQN_NAMES + FQF_NAMES)
+def test_a_run_with_the_merge_hidden_layer(name, tmp_path):
+    """A run with --merge-hidden-dim ends, and model.pt holds the layer and its width; for sac_iqn in the
+    ladder rung's form (--fraction-sampling fixed)."""
+    from tests.conftest import tiny_for, train_in_process
+
+    m = load_algo(name)
+    extra = dict(fraction_sampling="fixed") if name == "sac_iqn" else {}
+    args = dict(tiny_for(name), env="Pendulum-v1", total_timesteps=80, learning_starts=50, eval_freq=80,
+                merge_hidden_dim=8, compile=False, output_dir=str(tmp_path), run_name="run", **extra)
+    torch.manual_seed(args.get("seed", 1))
+    summary = train_in_process(m, args)
+    assert math.isfinite(summary["final_mean_return"])
+    model = torch.load(tmp_path / "run" / "model.pt", weights_only=True)
+    assert model["merge_hidden_dim"] == 8
+    assert model["critic"]["after_merge.0.weight"].shape == (2, 32, 8) and model["critic"]["out.weight"].shape == (2, 8, 1)
