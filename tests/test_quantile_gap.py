@@ -68,3 +68,15 @@ def test_the_ladder_table_and_the_entropy(tmp_path, monkeypatch):
     assert "-1.5" in mechanisms and "-12.5" in mechanisms and "-99" not in mechanisms
     # per run, each 10k window from 10k to 50k: the alpha at 41000 and 41100 in the last only
     assert "| qr seed 4 |  |  | nan nan nan 0.075 | nan nan nan -12.5 |" in mechanisms, mechanisms
+
+
+def test_the_spread_probe_tells_the_critics_apart(capsys):
+    """bench/experiments/critic_spread.py, 500 steps: a row per critic, and at step 500 the implicit
+    critic at fixed fractions has the mean closer and the spread farther than sac_qr's (2.00 / 0.44
+    against 0.42 / 6.11 on this project's machine)."""
+    probe = load_bench("experiments.critic_spread")
+    assert probe.main(["--steps", "500", "--merge-hidden-dims", ""]) == 0
+    rows = [line.split(" | ") for line in capsys.readouterr().out.splitlines()[2:]]
+    assert [row[0].lstrip("| ") for row in rows] == ["sac_qr", "sac_iqn --fraction-sampling fixed"]
+    (qr_mean, qr_spread, _), (iqn_mean, iqn_spread, _) = [map(float, row[1].split(" / ")) for row in rows]
+    assert iqn_mean < qr_mean and iqn_spread > 2 * qr_spread

@@ -40,7 +40,6 @@ def main(argv=None) -> int:
     p.add_argument("--merge-hidden-dims", default="64", help="the IQN critics with a layer after the merge")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
-    torch.set_num_threads(1)
     import sac_iqn
     import sac_qr
 
@@ -99,4 +98,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    torch.set_num_threads(1)  # small matrices: one thread is as fast, and leaves the other core free
     sys.exit(main())
