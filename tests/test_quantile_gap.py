@@ -74,8 +74,14 @@ def test_the_spread_probe_tells_the_critics_apart(capsys):
     """bench/experiments/critic_spread.py, 500 steps: a row per critic, and at step 500 the implicit
     critic at fixed fractions has the mean closer and the spread farther than sac_qr's (2.00 / 0.44
     against 0.42 / 6.11 on this project's machine)."""
-    probe = load_bench("experiments.critic_spread")
-    assert probe.main(["--steps", "500", "--merge-hidden-dims", ""]) == 0
+    import torch
+
+    probe, threads = load_bench("experiments.critic_spread"), torch.get_num_threads()
+    torch.set_num_threads(1)  # as the command runs it: small matrices, thread hand-offs cost more than the math
+    try:
+        assert probe.main(["--steps", "500", "--merge-hidden-dims", ""]) == 0
+    finally:
+        torch.set_num_threads(threads)
     rows = [line.split(" | ") for line in capsys.readouterr().out.splitlines()[2:]]
     assert [row[0].lstrip("| ") for row in rows] == ["sac_qr", "sac_iqn --fraction-sampling fixed"]
     (qr_mean, qr_spread, _), (iqn_mean, iqn_spread, _) = [map(float, row[1].split(" / ")) for row in rows]
