@@ -55,6 +55,9 @@ def test_the_ladder_table_and_the_entropy(tmp_path, monkeypatch):
     assert rows["qr"]["seeds"] == "5"
     assert rows["qr"]["scores (seed: score; * made before, reused)"] == "1: 922.9* 2: 1551.9* 3: 1019.1* 4: 100.0 5: 200.0"
     assert rows["iqn_fixed"]["scores (seed: score; * made before, reused)"] == "1: 3000.0 2: 400.0*"
+    # against sac_iqn's reused 265.8, 401.0, 1264.2: 3000 above all three, 400 above one: 4 of 6 pairs
+    assert rows["iqn_fixed"]["P(rung > sac_iqn) [95% CI]"].startswith("0.67 [")
+    assert rows["iqn"]["P(rung > sac_iqn) [95% CI]"] == ""
     with open(tmp_path / "out" / "runs.csv") as f:  # the earlier row kept, the runs made here added
         assert [(r["rung"], r["seed"], r["score"]) for r in csv.DictReader(f)] == [
             ("iqn_fixed", "2", "400.0"), ("iqn_fixed", "1", "3000.0000"), ("qr", "4", "100.0000"), ("qr", "5", "200.0000")]

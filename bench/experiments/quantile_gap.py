@@ -11,7 +11,8 @@ drawn from the runs of DIR alone. Writes into --out:
 - runs.csv: every run of DIR, its first, final and best evaluation, score and wall time; kept in
   docs/figures/quantile_gap/ (LADDER_RUNS), its runs join their rungs as runs made before;
 - ladder.md / ladder.csv: per rung its scores (mean of the last 5 evaluations, the sweep's score),
-  rliable's IQM with its stratified bootstrap 95% CI, P(rung > sac_qr) and P(rung > sac) with theirs;
+  rliable's IQM with its stratified bootstrap 95% CI, P(rung > sac_qr), P(rung > sac_iqn) and
+  P(rung > sac) with theirs;
 - curves.png: the evaluation return over the steps, per rung (mean over its seeds, each seed thin);
 - mechanisms.png: per rung over the steps (mean over seeds): the critic loss, the critic's mean
   predicted quantile, alpha, the policy's entropy, the calibration bias (predicted Q minus the mean
@@ -47,6 +48,8 @@ RUNGS = {
     "fqf": "sac_fqf: learned fractions",
     "sac": "sac: the expected-value SAC",
 }
+# The rungs every rung is compared with (P(rung > it)): the decision rules name sac_qr and sac_iqn
+REFERENCES = {"qr": "sac_qr", "iqn": "sac_iqn", "sac": "sac"}
 # Runs of the same code and flags made before in other folders: (rung, csv, column of the agent, agent)
 REUSED = [
     ("qr", "docs/figures/hopper50k_lr3e-4/runs.csv", "algo", "sac_qr"),
@@ -158,7 +161,7 @@ def main(argv=None) -> int:
         rows.append((rung, here, before))
     arrays = {rung: np.array([s for _, s in sorted(scores[rung].items())]).reshape(-1, 1) for rung in rungs}
     iqm = iqm_estimates(arrays, args.reps)
-    pairs = {f"{rung},{ref}": (arrays[rung], arrays[ref]) for rung in rungs for ref in ("qr", "sac")
+    pairs = {f"{rung},{ref}": (arrays[rung], arrays[ref]) for rung in rungs for ref in REFERENCES
              if ref in arrays and rung != ref}
     poi = improvement_estimates(pairs, args.reps)
 
@@ -181,13 +184,12 @@ def main(argv=None) -> int:
                                  f"{r.summary.get('wall_time', float('nan')):.0f}"])
 
     header = ["rung", "what", "seeds", "scores (seed: score; * made before, reused)", "IQM [95% CI]",
-              "P(rung > sac_qr) [95% CI]", "P(rung > sac) [95% CI]"]
+              *(f"P(rung > {REFERENCES[ref]}) [95% CI]" for ref in REFERENCES)]
     table = []
     for rung, here, before in rows:
         cells = " ".join(f"{seed}: {s:.1f}{'*' if seed in before else ''}" for seed, s in sorted(scores[rung].items()))
         table.append([rung, RUNGS.get(rung, rung), str(len(scores[rung])), cells, fmt_interval(iqm[rung]),
-                      fmt_interval(poi[f"{rung},qr"]) if f"{rung},qr" in poi else "",
-                      fmt_interval(poi[f"{rung},sac"]) if f"{rung},sac" in poi else ""])
+                      *(fmt_interval(poi[f"{rung},{ref}"]) if f"{rung},{ref}" in poi else "" for ref in REFERENCES)])
     with open(out / "ladder.csv", "w", newline="") as f:
         csv.writer(f).writerows([header] + table)
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + ["| " + " | ".join(r) + " |" for r in table]
