@@ -30,6 +30,15 @@ LONGEST_FILES_FIRST = ["test_compiled_update.py", "test_benchmark.py", "test_tun
                        "test_end_to_end.py", "test_bullet_tasks.py", "test_evaluate.py", "test_risk.py"]
 
 
+def pytest_configure(config):
+    # under -n 2 each worker has one core of the two: torch's default of one thread per core in both
+    # would put four threads on two cores, and small tensors then wait on each other's hand-offs
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        import torch
+
+        torch.set_num_threads(1)
+
+
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(LONGEST_FILES_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file's own order kept
