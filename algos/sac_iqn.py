@@ -26,10 +26,8 @@ Choices the paper leaves open, and ours (one line of why each):
 - Both critics see the same fractions in each row: their atoms are compared like for like.
 - Sampled fractions are clamped into [eps, 1 - eps] (eps = 2^-23): torch.rand can return exactly 0.
 - Merge: psi(s, a) (the second hidden layer, width E) times phi(tau), right before the linear output
-  (E -> 1; IQN merges one layer earlier): no hidden layer runs B x N times. At fixed fractions this
-  critic is sac_qr's output layer factored, W_i = w * phi(tau_i) with one shared bias.
-  `--merge-hidden-dim H`: IQN's own order instead, a ReLU layer of H units between the merge and
-  the output (B x N x E x H more multiply-adds a pass), to tell what the merge's place costs.
+  (E -> 1; IQN merges one layer earlier): no hidden layer runs B x N times. `--merge-hidden-dim H`:
+  IQN's order, a ReLU layer of H units between merge and output (B x N x E x H more a pass).
 - E = 256 = the hidden width: the paper's 3136 is the Atari conv-feature size (7 x 7 x 64).
 - Fraction embedding phi_c(tau) = ReLU(W_c cos(pi i tau) + b_c), i = 0..63, one per critic, as IQN.
 - Hidden width 256 (the paper's 265: a typo); one learning rate (paper: 6e-4) for critic, actor and
@@ -39,8 +37,8 @@ Choices the paper leaves open, and ours (one line of why each):
 - A time-limit end (truncated) bootstraps from the real final observation; only terminated stops it.
 - --risk: the actor's Q_beta is the mean of the critic at beta(tau) of its K fractions (as IQN);
   the loss's and the target's fractions stay U(0, 1). --tau-sampling forces the training fractions
-  only (utils/forced_fractions.py); calibration reads the critic at (2i + 1) / 200, i < 100 (at its
-  N fractions under --fraction-sampling fixed: between them it never learned).
+  only (utils/forced_fractions.py); calibration reads the critic at (2i + 1) / 200, i < 100 (under
+  --fraction-sampling fixed at its N fractions).
 Evaluation, calibration, stochastic tasks, risk, video, W&B, resume: docs/features.md (utils/).
 """
 
@@ -121,8 +119,7 @@ def check_args(args: Args):
     """The method's flags (utils.run checks the rest)."""
     checks.at_least_one(args, "n_quantiles", "buffer_size", "batch_size", "hidden_dim", "n_critics", "embedding_dim",
                         "n_cosines", "fraction_pool")
-    checks.not_negative(args, "learning_starts", "alpha", "n_target_quantiles", "n_policy_quantiles",
-                        "merge_hidden_dim")
+    checks.not_negative(args, "learning_starts", "alpha", "n_target_quantiles", "n_policy_quantiles", "merge_hidden_dim")
     checks.positive(args, "learning_rate", "kappa")
     checks.check_discount(args)
     parse_tau_sampling(args.tau_sampling)
@@ -341,8 +338,7 @@ class ImplicitQuantileCritics(nn.Module):
 
             Z_c[b, n] = w_c . ReLU(V_c m_c[b, n] + v_c) + b_c,   m_c[b, n] = psi_c[b] * phi_c[(b,) n]
 
-        merged m (C, B, N, E) -> (C, B, N): B x N x E x H multiply-adds per critic.
-        """
+        merged m (C, B, N, E) -> (C, B, N): B x N x E x H multiply-adds per critic."""
         members, rows, n, width = merged.shape
         return self.out(self.after_merge(merged.reshape(members, rows * n, width))).view(members, rows, n)
 
@@ -351,8 +347,7 @@ class ImplicitQuantileCritics(nn.Module):
 
             taus (N,)                           shared by all rows;
             taus (P,), index (B, N) into taus   row b at taus[index[b]]: Z at all P fractions is one
-                                                matmul, of which each row keeps its N (with
-                                                merge_hidden_dim: each row's N embeddings, gathered);
+                                                matmul, of which each row keeps its N;
             taus (B, N)                         each row its own (B x N embeddings).
         """
         x = torch.cat([obs, action], dim=-1)
@@ -365,7 +360,7 @@ class ImplicitQuantileCritics(nn.Module):
             return self.merge_per_row(features, embedding.unflatten(1, taus.shape))
         embedding = self.fraction_embedding(cosines.expand(members, *cosines.shape))  # (C, N, E)
         if index is not None and self.after_merge is not None:  # the hidden layer at each row's N, not all P
-            return self.merge_per_row(features, embedding[:, index])  # (C, B, N, E) gathered
+            return self.merge_per_row(features, embedding[:, index])
         quantiles = self.merge(features, embedding)  # (C, B, N), or (C, B, P) at a pool
         return quantiles if index is None else quantiles.gather(-1, index.expand(members, *index.shape))
 
