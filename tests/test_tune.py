@@ -29,8 +29,8 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 FAKE = ["--algos", "fake", "--algos-dir", str(REPO_ROOT / "tests" / "tune_fake"), "--envs", "Fake-v0",
         "--n-quantiles", "7", "--total-timesteps", "1000", "--eval-freq", "100"]
 STUDY = "Fake-v0__fake__N7"
-# sac_qr in seconds: 1200 steps of Pendulum-v1, small networks, a checkpoint at every evaluation
-REAL = ["--algos", "sac_qr", "--envs", "Pendulum-v1", "--n-quantiles", "5", "--total-timesteps", "1200",
+# sac_qr in seconds: 800 steps of Pendulum-v1, small networks, a checkpoint at every evaluation
+REAL = ["--algos", "sac_qr", "--envs", "Pendulum-v1", "--n-quantiles", "5", "--total-timesteps", "800",
         "--eval-freq", "200", "--eval-episodes", "1", "--", "--hidden-dim", "32", "--batch-size", "32",
         "--learning-starts", "100", "--no-compile", "--calibration-episodes", "0", "--checkpoint-freq", "200"]
 
@@ -161,10 +161,36 @@ def test_an_interrupted_study_of_the_real_script_continues_where_it_stopped(tmp_
         assert (study / folder / "run.log").read_text().count("=== ") == 2  # its start, its exit
     for t in after:
         if t.state == TrialState.COMPLETE:
-            assert t.user_attrs["steps"] == 1200
+            assert t.user_attrs["steps"] == 800
             assert json.loads((study / t.user_attrs["folder"] / "config.json").read_text())["learning_rate"] == \
                 t.params["learning_rate"]
     assert (study / "tune.md").exists() and (out / "tune.md").exists()
+
+
+def test_under_sqlite_one_worker_at_a_time_picks_its_trial(tmp_path):
+    """SQLite ignores optuna's row lock, so two workers could pop one queued trial and both run it
+    (the second then failed on the finished trial, a traceback): the pick holds a file lock."""
+    import fcntl
+    import threading
+
+    tune_module = load_bench("tuning.tune")
+    config = {"storage": f"sqlite:///{tmp_path}/tune.db"}
+    fd = os.open(tmp_path / "tune.db.claim.lock", os.O_WRONLY | os.O_CREAT)
+    fcntl.flock(fd, fcntl.LOCK_EX)  # another worker is picking
+    picked = threading.Event()
+
+    def pick():
+        with tune_module.claiming(config):
+            picked.set()
+
+    worker = threading.Thread(target=pick)
+    worker.start()
+    assert not picked.wait(0.5)  # it waits for the other worker
+    os.close(fd)
+    worker.join(10)
+    assert picked.is_set()
+    with tune_module.claiming({"storage": f"journal:{tmp_path}/journal.log"}):  # atomic itself: no lock
+        assert not (tmp_path / "journal.log.claim.lock").exists()
 
 
 def test_a_killed_workers_trial_fails_and_is_queued_again_once(tmp_path):

@@ -33,7 +33,9 @@ How a trial runs (the same locally and on SLURM):
 
 import argparse
 import ast
+import contextlib
 import csv
+import fcntl
 import json
 import math
 import os
@@ -407,6 +409,27 @@ def interrupted(study, trial, start: float, returns, why: str):
     raise Interrupted(why)
 
 
+@contextlib.contextmanager
+def claiming(config: dict):
+    """Held while a worker picks its next trial. Under SQLite two workers could pop the same queued
+    trial (SQLite ignores the row lock optuna asks for) and both run it, the second failing on the
+    finished trial: an exclusive lock on the storage's file beside it (<file>.claim.lock) makes the
+    pick one worker at a time. Journal and server storages pick atomically themselves."""
+    path = config["storage"].removeprefix("sqlite:///") if config["storage"].startswith("sqlite:///") else None
+    if path is None:
+        yield
+        return
+    fd = os.open(path + ".claim.lock", os.O_WRONLY | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        except OSError:
+            pass  # a file system without flock: as before, unlocked
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
 def work(config: dict, worker: int, threads: int) -> int:
     """Trials, study after study, until each has its budget or this worker is stopped."""
     quiet_optuna()
@@ -415,12 +438,13 @@ def work(config: dict, worker: int, threads: int) -> int:
         study = load(config, spec, worker)
         failures = 0
         while not stop.name:
-            retry_stale(study, config["stale_after"])
-            if not budget_left(study, config["trials"]):
-                break
-            trial = study.ask()
-            if over_budget(study, trial, config["trials"]):
-                break
+            with claiming(config):
+                retry_stale(study, config["stale_after"])
+                if not budget_left(study, config["trials"]):
+                    break
+                trial = study.ask()
+                if over_budget(study, trial, config["trials"]):
+                    break
             try:
                 outcome = run_trial(config, spec, study, trial, threads, stop)
             except Interrupted as e:
