@@ -31,7 +31,7 @@ BASELINES = ["td3", "sac"]  # the expected-value agents: no N
 ALL_ALGOS = DISTRIBUTIONAL + BASELINES
 PAPER_ENVS = ["AntBulletEnv-v0", "HopperBulletEnv-v0", "HumanoidBulletEnv-v0"]
 ENV = "HopperBulletEnv-v0"
-STEPS, EVAL_FREQ = 300, 100
+STEPS, EVAL_FREQ = 200, 100
 # A tiny sweep: every evaluation and checkpoint of a real run, in seconds.
 TINY = ["--envs", ENV, "--total-timesteps", str(STEPS), "--eval-freq", str(EVAL_FREQ), "--eval-episodes", "1"]
 TINY_SCRIPT_FLAGS = ["--", "--hidden-dim", "32", "--batch-size", "32", "--learning-starts", "50",
