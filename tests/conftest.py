@@ -35,12 +35,8 @@ def pytest_configure(config):
     # would put four threads on two cores, and small tensors then wait on each other's hand-offs
     if os.environ.get("PYTEST_XDIST_WORKER"):
         import torch
-        import torch._inductor.config
 
         torch.set_num_threads(1)
-        # and inductor compiles in the worker itself: its default pool of compile processes (each
-        # importing torch) has no core of its own to run on
-        torch._inductor.config.compile_threads = 1
 
 
 def pytest_collection_modifyitems(config, items):

@@ -11,8 +11,8 @@ drawn from the runs of DIR alone. Writes into --out:
 - runs.csv: every run of DIR, its first, final and best evaluation, score and wall time; kept in
   docs/figures/quantile_gap/ (LADDER_RUNS), its runs join their rungs as runs made before;
 - ladder.md / ladder.csv: per rung its scores (mean of the last 5 evaluations, the sweep's score),
-  rliable's IQM with its stratified bootstrap 95% CI, P(rung > sac_qr), P(rung > sac_iqn) and
-  P(rung > sac) with theirs;
+  rliable's IQM with its stratified bootstrap 95% CI, P(rung > sac_qr), P(rung > sac_iqn),
+  P(rung > sac_fqf) and P(rung > sac) with theirs;
 - curves.png: the evaluation return over the steps, per rung (mean over its seeds, each seed thin);
 - mechanisms.png: per rung over the steps (mean over seeds): the critic loss, the critic's mean
   predicted quantile, alpha, the policy's entropy, the calibration bias (predicted Q minus the mean
@@ -47,9 +47,13 @@ RUNGS = {
     "iqn": "sac_iqn: sampled fractions",
     "fqf": "sac_fqf: learned fractions",
     "sac": "sac: the expected-value SAC",
+    "fqf_width": "sac_fqf --target-atom-weights width: FQF's target atoms weighted by their steps",
+    "iqn_fixed_outside": "sac_iqn --target-policy-fractions fixed: sampled in the loss, fixed in the target and the actor",
+    "fqf_frozen": "sac_fqf --fpn-learning-rate 1e-12: FQF's fractions held where the FPN starts",
 }
-# The rungs every rung is compared with (P(rung > it)): the decision rules name sac_qr and sac_iqn
-REFERENCES = {"qr": "sac_qr", "iqn": "sac_iqn", "sac": "sac"}
+# The rungs every rung is compared with (P(rung > it)): the decision rules name sac_qr and sac_iqn,
+# and the FQF rungs' rule sac_fqf
+REFERENCES = {"qr": "sac_qr", "iqn": "sac_iqn", "fqf": "sac_fqf", "sac": "sac"}
 # Runs of the same code and flags made before in other folders: (rung, csv, column of the agent, agent)
 REUSED = [
     ("qr", "docs/figures/hopper50k_lr3e-4/runs.csv", "algo", "sac_qr"),
