@@ -89,3 +89,31 @@ def test_the_spread_probe_tells_the_critics_apart(capsys):
     assert [row[0].lstrip("| ") for row in rows] == ["sac_qr", "sac_iqn --fraction-sampling fixed"]
     (qr_mean, qr_spread, _), (iqn_mean, iqn_spread, _) = [map(float, row[1].split(" / ")) for row in rows]
     assert iqn_mean < qr_mean and iqn_spread > 2 * qr_spread
+
+
+def test_the_pendulum_stability_table_counts_what_evaluate_prints(tmp_path, capsys):
+    """Item 5's table: each run's last evaluation, collapsed below -300, and its final model's episodes,
+    the same returns as `algos/evaluate.py RUN --episodes K`, those below -600 lost."""
+    from tests.conftest import TINY, load_algo
+
+    m = load_algo("sac_qr")
+    for seed in (21, 22):
+        m.train(m.Args(**dict(TINY, env="Pendulum-v1", seed=seed, total_timesteps=200, eval_freq=100, output_dir=str(tmp_path), run_name=f"s{seed}")))
+    (tmp_path / "not_pendulum").mkdir()  # no summary.json: not a finished run, left out
+    stability = load_bench("experiments.pendulum_stability")
+    assert stability.main([str(tmp_path), "--episodes", "3"]) == 0
+    rows = {int(r["seed"]): r for r in csv.DictReader(open(tmp_path / "plots" / "pendulum_stability.csv"))}
+    assert sorted(rows) == [21, 22]
+    evaluate = load_algo("evaluate")
+    for seed, row in rows.items():
+        capsys.readouterr()
+        assert evaluate.main([str(tmp_path / f"s{seed}"), "--episodes", "3"]) == 0
+        printed = [float(line.split("return ")[1].split(",")[0]) for line in capsys.readouterr().out.splitlines()
+                   if line.startswith("episode ")]
+        returns = [float(r) for r in row["returns"].split()]
+        np.testing.assert_allclose(returns, printed, atol=0.05)
+        assert int(row["lost"]) == sum(r < -600 for r in returns)
+        last = float(list(csv.DictReader(open(tmp_path / f"s{seed}" / "eval.csv")))[-1]["mean_return"])
+        assert row["collapsed"] == str(last < -300) and abs(float(row["last_eval"]) - last) < 0.05
+    table = (tmp_path / "plots" / "pendulum_stability.md").read_text()
+    assert f"| sac_qr | 2 | 21: {rows[21]['last_eval']} 22: {rows[22]['last_eval']} |" in table
