@@ -116,4 +116,4 @@ def test_the_pendulum_stability_table_counts_what_evaluate_prints(tmp_path, caps
         last = float(list(csv.DictReader(open(tmp_path / f"s{seed}" / "eval.csv")))[-1]["mean_return"])
         assert row["collapsed"] == str(last < -300) and abs(float(row["last_eval"]) - last) < 0.05
     table = (tmp_path / "plots" / "pendulum_stability.md").read_text()
-    assert f"| sac_qr | 2 | 21: {rows[21]['last_eval']} 22: {rows[22]['last_eval']} |" in table
+    assert f"| sac_qr | 2 | 21: {float(rows[21]['last_eval'])} 22: {float(rows[22]['last_eval'])} |" in table

@@ -26,6 +26,7 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:  # run as a file: the project root on the path, for `import bench.*`
     sys.path.insert(0, str(ROOT))
 from bench.paths import load_algo  # noqa: E402
+from bench.plots.tables import write_csv  # noqa: E402
 
 TASK = "Pendulum-v1"
 COLLAPSED = -300.0  # a run whose last evaluation is below this has collapsed (issue 30's threshold)
@@ -80,10 +81,7 @@ def main(argv=None) -> int:
                      "lost": sum(r < LOST for r in returns), "returns": " ".join(f"{r:.1f}" for r in returns)})
     out = args.out or args.root / "plots"
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / "pendulum_stability.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    write_csv(out / "pendulum_stability.csv", rows)
     by_algo = defaultdict(list)
     for row in rows:
         by_algo[row["algo"]].append(row)
