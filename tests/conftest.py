@@ -13,6 +13,7 @@ import csv
 import importlib.util
 import io
 import os
+import shutil
 import subprocess
 import sys
 import types
@@ -425,3 +426,55 @@ def save_as_from_cuda(obj, path):
         mp.setattr(torch.serialization, "_package_registry",
                    [(-1, lambda storage: "cuda:0", lambda storage, location: None), *registry])
         torch.save(obj, path)
+
+
+# SLURM: a real single-node cluster on localhost (tests/test_benchmark.py, tests/test_tune.py)
+START_SLURM = REPO_ROOT / "tests" / "slurm" / "start_slurm.sh"
+SLURM_DIR = Path(os.environ.get("BENCH_SLURM_DIR", "/tmp/bench-slurm"))
+SLURM_STARTED = SLURM_DIR.with_name(SLURM_DIR.name + ".started-by-pytest")  # the tests started it: they stop it
+
+
+def slurm_env() -> dict:
+    env = {**os.environ, "PATH": os.environ.get("PATH", "") + ":/usr/sbin"}
+    local_conf = SLURM_DIR / "slurm.conf"
+    if "SLURM_CONF" not in env and local_conf.exists():
+        env["SLURM_CONF"] = str(local_conf)  # the cluster tests/slurm/start_slurm.sh started
+    return env
+
+
+def slurm_is_up(env) -> bool:
+    try:
+        return subprocess.run(["sinfo", "-h"], env=env, capture_output=True, timeout=10).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+
+
+@pytest.fixture(scope="session")
+def slurm():
+    """The environment for SLURM's commands of a running cluster, started here if need be: once per
+    test run (its start takes ~15 s), under a lock that the workers of -n share; what the tests
+    started, pytest_sessionfinish stops once every worker has finished."""
+    from filelock import FileLock
+
+    if shutil.which("sbatch") is None:
+        pytest.skip("SLURM is not installed (apt-get install slurm-wlm munge; tests/slurm/start_slurm.sh starts it)")
+    with FileLock(str(SLURM_DIR.with_name(SLURM_DIR.name + ".lock"))):
+        env = slurm_env()
+        if not slurm_is_up(env):
+            if os.geteuid() != 0:
+                pytest.skip("no SLURM cluster is running, and starting one (tests/slurm/start_slurm.sh) needs root")
+            proc = subprocess.run(["bash", str(START_SLURM)], capture_output=True, text=True, timeout=120)
+            if proc.returncode != 0:
+                pytest.skip(f"could not start SLURM with tests/slurm/start_slurm.sh: {proc.stderr.strip()}")
+            SLURM_STARTED.touch()
+            env = slurm_env()
+            if not slurm_is_up(env):
+                pytest.skip("tests/slurm/start_slurm.sh ran, but sinfo does not answer")
+    return env
+
+
+def pytest_sessionfinish(session):
+    # in the process that runs pytest (under -n: the controller, after its workers), not in a worker
+    if not os.environ.get("PYTEST_XDIST_WORKER") and SLURM_STARTED.exists():
+        subprocess.run(["bash", str(START_SLURM), "--stop"], capture_output=True, timeout=60)
+        SLURM_STARTED.unlink(missing_ok=True)

@@ -24,7 +24,6 @@ from tests.conftest import load_bench
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 BENCHMARK = REPO_ROOT / "benchmark.sh"
-START_SLURM = REPO_ROOT / "tests" / "slurm" / "start_slurm.sh"
 
 DISTRIBUTIONAL = ["td3_qr", "td3_iqn", "td3_fqf", "sac_qr", "sac_iqn", "sac_fqf"]
 BASELINES = ["td3", "sac"]  # the expected-value agents: no N
@@ -511,42 +510,6 @@ def test_plot_without_finished_runs_is_an_error(tmp_path, assert_error_exit):
 # ---------------------------------------------------------------------------------------------
 # SLURM: a real single-node cluster on localhost
 # ---------------------------------------------------------------------------------------------
-
-
-def slurm_env() -> dict:
-    env = {**os.environ, "PATH": os.environ.get("PATH", "") + ":/usr/sbin"}
-    local_conf = Path(os.environ.get("BENCH_SLURM_DIR", "/tmp/bench-slurm")) / "slurm.conf"
-    if "SLURM_CONF" not in env and local_conf.exists():
-        env["SLURM_CONF"] = str(local_conf)  # the cluster tests/slurm/start_slurm.sh started
-    return env
-
-
-def slurm_is_up(env) -> bool:
-    try:
-        return subprocess.run(["sinfo", "-h"], env=env, capture_output=True, timeout=10).returncode == 0
-    except (OSError, subprocess.TimeoutExpired):
-        return False
-
-
-@pytest.fixture(scope="module")
-def slurm(tmp_path_factory):
-    """The environment for SLURM's commands of a running cluster, started here if need be."""
-    if shutil.which("sbatch") is None:
-        pytest.skip("SLURM is not installed (apt-get install slurm-wlm munge; tests/slurm/start_slurm.sh starts it)")
-    env = slurm_env()
-    started = False
-    if not slurm_is_up(env):
-        if os.geteuid() != 0:
-            pytest.skip("no SLURM cluster is running, and starting one (tests/slurm/start_slurm.sh) needs root")
-        proc = subprocess.run(["bash", str(START_SLURM)], capture_output=True, text=True, timeout=120)
-        if proc.returncode != 0:
-            pytest.skip(f"could not start SLURM with tests/slurm/start_slurm.sh: {proc.stderr.strip()}")
-        env, started = slurm_env(), True
-        if not slurm_is_up(env):
-            pytest.skip("tests/slurm/start_slurm.sh ran, but sinfo does not answer")
-    yield env
-    if started:
-        subprocess.run(["bash", str(START_SLURM), "--stop"], capture_output=True, timeout=60)
 
 
 def squeue(job_id, env) -> list:

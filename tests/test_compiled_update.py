@@ -16,10 +16,12 @@ from tests.conftest import ALGOS, broken_compile, load_algo, tiny_for
 SHORT = dict(env="Pendulum-v1", total_timesteps=70, learning_starts=50, eval_freq=70, log_freq=10)
 
 
-# the defaults in every script; and two settings whose code paths differ under compile: cpw's
-# bisection runs eagerly inside the compiled update (a graph break), Beta draws the forced fractions
-CASES = [(name, {}) for name in ALGOS] + [("td3_fqf", dict(risk="cpw")),
-                                          ("sac_iqn", dict(risk="wang", tau_sampling="beta:0.3,0.3"))]
+# every script once (each compile costs 20-80 s here, most of it g++): at its defaults, but for two
+# settings whose code paths differ under compile, each in the script that uses it most: cpw's bisection
+# runs eagerly inside td3_fqf's compiled update (a graph break), Beta draws sac_iqn's fractions under
+# wang. What they replace is compiled elsewhere: neutral risk in the 4 others, stratified fractions in td3_iqn.
+SETTINGS = {"td3_fqf": dict(risk="cpw"), "sac_iqn": dict(risk="wang", tau_sampling="beta:0.3,0.3")}
+CASES = [(name, SETTINGS.get(name, {})) for name in ALGOS]
 
 
 @pytest.mark.parametrize("name,extra", CASES, ids=[name + "".join(f"-{v}" for v in extra.values()) for name, extra in CASES])

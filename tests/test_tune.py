@@ -19,8 +19,7 @@ from pathlib import Path
 import pytest
 
 from tests.conftest import load_bench
-from tests.test_benchmark import (BENCHMARK, TIMEOUT_S, benchmark, read_csv_rows as read_rows,  # noqa: F401
-                                  requeue_task_0_and_wait, slurm)  # slurm: a fixture
+from tests.test_benchmark import BENCHMARK, TIMEOUT_S, benchmark, read_csv_rows as read_rows, requeue_task_0_and_wait
 
 optuna = pytest.importorskip("optuna")
 from optuna.trial import TrialState  # noqa: E402
@@ -302,7 +301,7 @@ def test_a_script_that_refuses_its_flags_stops_the_study(tmp_path, assert_error_
     assert len(trials_of(f"sqlite:///{tmp_path}/tune/tune.db")) == 1
 
 
-def test_a_slurm_array_of_workers_shares_one_study(slurm, tmp_path):  # noqa: F811
+def test_a_slurm_array_of_workers_shares_one_study(slurm, tmp_path):
     out = tmp_path / "tune"
     storage = f"journal:{out}/journal.log"  # a journal file: what a shared file system holds best
     study = [*FAKE, "--trials", 6, "--storage", storage, "--output-dir", out]
