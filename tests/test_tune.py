@@ -113,19 +113,19 @@ def test_two_parameters_give_importances_and_the_shared_set(tmp_path):
 
 def test_an_interrupted_study_of_the_real_script_continues_where_it_stopped(tmp_path):
     out = tmp_path / "tune"
-    args = ["--trials", 3, "--jobs", 2, "--threads", 1, "--output-dir", out, *REAL]
+    args = ["--trials", 2, "--jobs", 1, "--threads", 1, "--output-dir", out, *REAL]
     proc = subprocess.Popen(["bash", str(BENCHMARK), "--tune", *map(str, args)], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHON": sys.executable})
     study = out / "Pendulum-v1__sac_qr__N5"
     deadline = time.time() + TIMEOUT_S
-    # Ctrl-C once a trial has finished and a running one has a checkpoint to resume from
+    # Ctrl-C once a trial has finished and the next has a checkpoint to resume from (one at a time:
+    # two workers sharing one study are tested below: the SLURM array and the SQLite pick)
     storage = f"sqlite:///{out}/tune.db"
 
     def complete_and_checkpointed():
-        # trials 0 and 1 run side by side and end close together: interrupt once both have completed
-        # and trial 2 has its first checkpoint, far from its end, so that no trial finishes meanwhile
+        # trial 1's first checkpoint is far from its end (200 of 800 steps): it stops before finishing
         trials = trials_of(storage, study.name) if (out / "tune.json").exists() else []
-        return count(trials, TrialState.COMPLETE) >= 2 and (study / "trial_0002" / "checkpoint.pt").exists()
+        return count(trials, TrialState.COMPLETE) >= 1 and (study / "trial_0001" / "checkpoint.pt").exists()
 
     while not complete_and_checkpointed():
         assert time.time() < deadline and proc.poll() is None, proc.stdout.read() if proc.poll() is not None else ""
@@ -149,7 +149,7 @@ def test_an_interrupted_study_of_the_real_script_continues_where_it_stopped(tmp_
     again = tune(*args)
     assert again.returncode == 0, again.stdout + again.stderr
     after = trials_of(storage, study.name)
-    assert count(after, TrialState.COMPLETE, TrialState.PRUNED) == 3
+    assert count(after, TrialState.COMPLETE, TrialState.PRUNED) == 2
     for t in waiting:  # each ran again in its folder, from its checkpoint if it had one
         retry = next(r for r in after if r.number == t.number)
         assert retry.state in (TrialState.COMPLETE, TrialState.PRUNED)
