@@ -344,3 +344,30 @@ def test_calibration_reads_a_fixed_fraction_critic_at_its_fractions(name):
     np.testing.assert_array_equal(atoms, expected[lower].detach().numpy())
     assert weights.tolist() == [1 / 7] * 7 and q == pytest.approx(float(expected[lower].mean()))
     assert len(m.critic_distribution(critic, obs, action)[0]) == 100
+
+
+@pytest.mark.parametrize("base", ["td3", "sac"])
+def test_fqf_at_equal_fractions_is_the_implicit_critic_at_fixed_ones(base):
+    """At equal proposals FQF is the rung `iqn_fixed` (quantile-gap.md): the same network (one state
+    dict loads into both) gives the same quantiles at the midpoints (2i + 1) / (2N), its staircase Q
+    is their mean, and its loss (equal target weights) is IQN's, value and gradient."""
+    iqn, fqf = load_algo(f"{base}_iqn"), load_algo(f"{base}_fqf")
+    torch.manual_seed(0)
+    critics, rows, n, obs_dim, act_dim = 2, 32, 7, 5, 2
+    implicit = iqn.ImplicitQuantileCritics(obs_dim, act_dim, 16, 16, 8, critics)
+    learned = fqf.ImplicitQuantileCritics(obs_dim, act_dim, 16, 16, 8, critics)
+    learned.load_state_dict(implicit.state_dict())
+    obs, actions = torch.randn(rows, obs_dim), torch.rand(rows, act_dim) * 2 - 1
+    equal = torch.linspace(0, 1, n + 1).expand(critics, rows, n + 1)  # (C, B, N+1)
+    midpoints = fqf.midpoint_fractions(equal)  # (C, B, N)
+    torch.testing.assert_close(midpoints, iqn.fixed_fractions(n).expand(critics, rows, n), rtol=0, atol=1e-7)
+    quantiles = implicit(obs, actions, iqn.fixed_fractions(n))  # (C, B, N)
+    torch.testing.assert_close(learned(learned.state_action_features(obs, actions), midpoints), quantiles)
+    torch.testing.assert_close(fqf.fqf_q_value(equal, quantiles), quantiles.mean(-1))
+
+    predicted = torch.randn(critics, rows, n, requires_grad=True)
+    target = 3 * torch.randn(rows, n)
+    taus = iqn.fixed_fractions(n).expand(critics, rows, n)
+    loss_iqn, loss_fqf = (m.quantile_huber_loss(predicted, target, taus, 1.0) for m in (iqn, fqf))
+    assert loss_fqf.item() == loss_iqn.item() and loss_iqn.item() > 0
+    assert torch.equal(*(torch.autograd.grad(loss, predicted)[0] for loss in (loss_iqn, loss_fqf)))
