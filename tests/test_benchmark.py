@@ -296,13 +296,17 @@ def test_slurm_manifest_of_a_baseline_runs_it_without_n(tmp_path):
 # ---------------------------------------------------------------------------------------------
 
 SWEEP_ALGOS, SWEEP_NS, SWEEP_SEEDS = ["td3_qr", "sac_qr", "sac"], [7, 51], [1, 2]
+# longer than TINY's runs: a run found with its first checkpoint (step 100) has 500 steps to go, so the
+# interrupt reaches it midway even on a fast machine (with 200 steps it could finish first: CI did)
+SWEEP_STEPS = 600
 SWEEP_GROUPS = [(a, n) for a in SWEEP_ALGOS for n in ([None] if a in BASELINES else SWEEP_NS)]  # (algo, N)
 SWEEP_RUNS = [run_name(ENV, a, n, s) for a, n in SWEEP_GROUPS for s in SWEEP_SEEDS]
 
 
 def sweep_args(output_dir):
     return ["--algos", " ".join(SWEEP_ALGOS), "--n-quantiles", " ".join(map(str, SWEEP_NS)),
-            "--seeds", str(len(SWEEP_SEEDS)), *TINY, "--output-dir", output_dir, "--jobs", "2", *TINY_SCRIPT_FLAGS]
+            "--seeds", str(len(SWEEP_SEEDS)), *TINY, "--total-timesteps", str(SWEEP_STEPS), "--output-dir", output_dir,
+            "--jobs", "2", *TINY_SCRIPT_FLAGS]
 
 
 FAILS_FIRST = run_name(ENV, "td3_qr", 7, 2)  # fails in the first, interrupted sweep
@@ -355,7 +359,7 @@ def test_rerun_finishes_everything_and_redoes_nothing(tiny_sweep):
     assert second.returncode == 0, second.stdout + second.stderr
     assert f"{len(before)} finished already, {len(SWEEP_RUNS) - len(before)} to run" in second.stdout
     for name in SWEEP_RUNS:
-        assert_complete(out / name)
+        assert_complete(out / name, SWEEP_STEPS)
     for name, (mtime, log) in before.items():  # finished runs: not started again, outputs untouched
         assert (out / name / "summary.json").stat().st_mtime_ns == mtime
         assert (out / name / "run.log").read_text() == log
@@ -497,7 +501,7 @@ def test_plot_of_an_incomplete_sweep_says_what_is_missing(tiny_sweep, tmp_path):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "incomplete sweep: 2 run(s)" in proc.stdout
     missing = (sweep / "plots" / "missing.txt").read_text().splitlines()
-    assert missing == [f"{unfinished}: unfinished, last evaluation at step {STEPS}", f"{gone}: not started"]
+    assert missing == [f"{unfinished}: unfinished, last evaluation at step {SWEEP_STEPS}", f"{gone}: not started"]
     seeds = {(r["algo"], r["n_quantiles"]): int(r["seeds"]) for r in read_csv_rows(sweep / "plots" / "summary.csv")}
     assert seeds[("td3_qr", "7")] == 1 and seeds[("sac_qr", "51")] == 1 and seeds[("sac_qr", "7")] == 2
     assert (sweep / "plots" / f"{ENV}__sac_qr__resolutions.png").exists()
