@@ -117,3 +117,15 @@ def test_the_pendulum_stability_table_counts_what_evaluate_prints(tmp_path, caps
         assert row["collapsed"] == str(last < -300) and abs(float(row["last_eval"]) - last) < 0.05
     table = (tmp_path / "plots" / "pendulum_stability.md").read_text()
     assert f"| sac_qr | 2 | 21: {float(rows[21]['last_eval'])} 22: {float(rows[22]['last_eval'])} |" in table
+
+
+def test_the_rank_test_counts_every_split():
+    gap = load_bench("experiments.quantile_gap")
+    assert gap.pairs_won([1.0, 5.0], [2.0, 5.0]) == 1.5  # 5 > 2, and a tie counts a half
+    # 2 against 2 at the bottom: of the 6 splits of {1, 2, 3, 4} only {1, 2} wins no pair
+    assert gap.rank_test([1.0, 2.0], [3.0, 4.0], "below") == (1, 6)
+    assert gap.rank_test([1.0, 2.0], [3.0, 4.0], "above") == (6, 6)
+    assert gap.rank_test([3.0, 4.0], [1.0, 2.0], "above") == (1, 6)
+    # fqf_frozen's 3 runs against iqn_fixed's 5 (the page's 3-seed reading): 4 of 15 pairs, p = 11/56
+    frozen, fixed = [295.7, 493.3, 1053.4], [1017.9, 1002.6, 550.8, 1530.7, 1014.1]
+    assert gap.pairs_won(frozen, fixed) == 4 and gap.rank_test(frozen, fixed, "below") == (11, 56)

@@ -13,6 +13,8 @@ drawn from the runs of DIR alone. Writes into --out:
 - ladder.md / ladder.csv: per rung its scores (mean of the last 5 evaluations, the sweep's score),
   rliable's IQM with its stratified bootstrap 95% CI, P(rung > sac_qr), P(rung > sac_iqn),
   P(rung > sac_fqf) and P(rung > sac) with theirs;
+  below it, the comparisons the page's rules decided before their runs (DECIDED): P(rung > other)
+  as pairs won, and the exact one-sided rank (Mann-Whitney) test's p;
 - curves.png: the evaluation return over the steps, per rung (mean over its seeds, each seed thin);
 - mechanisms.png: per rung over the steps (mean over seeds): the critic loss, the critic's mean
   predicted quantile, alpha, the policy's entropy, the calibration bias (predicted Q minus the mean
@@ -25,6 +27,7 @@ The policy's entropy is not logged by the scripts; it is read off the logged alp
 
 import argparse
 import csv
+import itertools
 import sys
 from collections import defaultdict
 from pathlib import Path
@@ -61,6 +64,11 @@ REUSED = [
     ("fqf", "docs/figures/hopper50k_lr3e-4/runs.csv", "algo", "sac_fqf"),
 ]
 SAC_REUSED = ("docs/figures/baselines/hopper/peers.csv", "sac")  # sac.py at 3e-4, seeds 1-3 (baselines.md)
+# The comparisons the page's rules decide by, each written before its runs: (rung, the rung it is tested
+# against, the side the rule asks about). A rank test, not the bootstrap: 3 or 5 runs a side are too few
+# for a bootstrap interval to mean much, and the exact test over every split of the pooled scores needs no model
+DECIDED = [("fqf_frozen", "iqn_fixed", "below"), ("fqf_frozen", "fqf", "above"),
+           ("iqn_fixed_outside", "iqn", "above"), ("iqn_fixed_outside", "iqn_fixed", "below")]
 LADDER_RUNS = "docs/figures/quantile_gap/runs.csv"  # every ladder run made before, as runs.csv below writes them
 # Runs whose calibration.csv read the critic at the 100-point grid, where under --fraction-sampling fixed
 # it never trained (made before b39ca7b, which reads such a critic at its N fractions): left out of the
@@ -93,6 +101,26 @@ def reused_scores(root: Path) -> dict:
                 for seed, score in enumerate(row["scores (mean of last 5)"].split(), start=1):
                     found["sac"][seed] = float(score)
     return found
+
+
+def pairs_won(x, y) -> float:
+    """U = #{(i, j): x_i > y_j} + #{x_i = y_j} / 2, that is len(x) len(y) P(X > Y)."""
+    x, y = np.asarray(x, float)[:, None], np.asarray(y, float)[None, :]
+    return float((x > y).sum() + 0.5 * (x == y).sum())
+
+
+def rank_test(x, y, side: str) -> tuple[int, int]:
+    """The exact one-sided rank (Mann-Whitney) test of x against y: of the C(m + n, m) splits of the
+    pooled scores into groups of m = len(x) and n = len(y), how many have a U (pairs_won) at least as
+    far to `side` ('above': U >= the observed U, 'below': U <= it). Returns (those splits, all splits): p."""
+    pooled, observed = list(x) + list(y), pairs_won(x, y)
+    count = total = 0
+    for chosen in itertools.combinations(range(len(pooled)), len(x)):
+        rest = [v for j, v in enumerate(pooled) if j not in chosen]
+        u = pairs_won([pooled[i] for i in chosen], rest)
+        count += u >= observed if side == "above" else u <= observed
+        total += 1
+    return count, total
 
 
 def scalars(run_dir: Path) -> dict:
@@ -197,6 +225,18 @@ def main(argv=None) -> int:
     with open(out / "ladder.csv", "w", newline="") as f:
         csv.writer(f).writerows([header] + table)
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + ["| " + " | ".join(r) + " |" for r in table]
+    decided = [["rung", "against", "the rule asks: rung", "runs", "P(rung > against): pairs won", "one-sided rank test p"]]
+    for rung, other, side in DECIDED:
+        if rung in scores and other in scores:
+            x, y = list(scores[rung].values()), list(scores[other].values())
+            won, (count, splits) = pairs_won(x, y), rank_test(x, y, side)
+            decided.append([rung, other, side, f"{len(x)} v {len(y)}", f"{won:g}/{len(x) * len(y)} = {won / (len(x) * len(y)):.2f}",
+                            f"{count}/{splits} = {count / splits:.3f}"])
+    if len(decided) > 1:
+        lines += ["", "The comparisons the rules decide by (exact one-sided rank test: the share of all splits of the "
+                  "pooled scores whose pairs won are at least as far to the rule's side):", "",
+                  "| " + " | ".join(decided[0]) + " |", "|" + "---|" * len(decided[0])] + \
+            ["| " + " | ".join(r) + " |" for r in decided[1:]]
     (out / "ladder.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
