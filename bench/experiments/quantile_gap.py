@@ -68,7 +68,8 @@ SAC_REUSED = ("docs/figures/baselines/hopper/peers.csv", "sac")  # sac.py at 3e-
 # against, the side the rule asks about). A rank test, not the bootstrap: 3 or 5 runs a side are too few
 # for a bootstrap interval to mean much, and the exact test over every split of the pooled scores needs no model
 DECIDED = [("fqf_frozen", "iqn_fixed", "below"), ("fqf_frozen", "fqf", "above"),
-           ("iqn_fixed_outside", "iqn", "above"), ("iqn_fixed_outside", "iqn_fixed", "below")]
+           ("iqn_fixed_outside", "iqn", "above"), ("iqn_fixed_outside", "iqn_fixed", "below"),
+           ("fqf_width", "fqf", "above"), ("fqf_width", "iqn_fixed", "below")]
 LADDER_RUNS = "docs/figures/quantile_gap/runs.csv"  # every ladder run made before, as runs.csv below writes them
 # Runs whose calibration.csv read the critic at the 100-point grid, where under --fraction-sampling fixed
 # it never trained (made before b39ca7b, which reads such a critic at its N fractions): left out of the
