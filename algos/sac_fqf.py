@@ -99,7 +99,8 @@ class Args(RunArgs):
     """weight of the entropy of the proposed fractions in the FPN's loss (a bonus)"""
     target_atom_weights: Literal["equal", "width"] = "equal"
     """weight of each target atom in the loss: equal (1/N, the published FQF) or width (its step's width
-    tau'_{j+1} - tau'_j, the target critic's staircase: under SAC on Hopper it kept the critic from running away)"""
+    tau'_{j+1} - tau'_j, the target critic's staircase: under SAC on Hopper it kept the critic from running away
+    and scored above equal, 5 seeds)"""
     alpha: float = 0.2
     """entropy coefficient (its start value when autotuned)"""
     autotune: bool = True

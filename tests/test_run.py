@@ -18,7 +18,7 @@ from utils import checks
 from utils.checks import UserError
 from utils.envs import evaluate, make_env, to_env_action
 from utils.naming import run_name, setting_label, setting_parts
-from utils.run import NonFiniteFlag, Run, RunArgs, check_run_args, main
+from utils.run import NonFiniteFlag, Run, RunArgs, after_event_files, check_run_args, main
 
 # ---------------------------------------------------------------------------------------------
 # RunArgs' checks
@@ -282,3 +282,31 @@ def test_non_finite_flag_names_the_first_bad_step_and_only_when_checked():
     flag.record(8, torch.tensor(0.0))
     with pytest.raises(FloatingPointError, match=r"non-finite loss at step 6$"):
         flag.check()
+
+
+def test_a_resumed_runs_event_file_is_read_after_the_stopped_runs(tmp_path, monkeypatch):
+    """TensorBoard reads a folder's event files in name order: a file named in this very second, by
+    a host name that sorts after any (~), would come after a new writer's file of the same second;
+    after_event_files waits into the next second, so the new file sorts last."""
+    import time
+
+    from torch.utils.tensorboard import SummaryWriter
+
+    now = int(time.time())
+    stopped = tmp_path / f"events.out.tfevents.{now:010d}.~.1.9"
+    stopped.write_bytes(b"")
+    (tmp_path / f"events.out.tfevents.{now - 100:010d}.~.1.8").write_bytes(b"")  # an older one: no matter
+    after_event_files(str(tmp_path))
+    assert time.time() >= now + 1
+    with SummaryWriter(str(tmp_path)) as writer:
+        writer.add_scalar("x", 1.0, 1)
+    newest = sorted(p.name for p in tmp_path.iterdir())[-1]
+    assert newest != stopped.name and newest.startswith("events.out.tfevents.")
+    # a file dated ahead by a skewed clock is not waited for, nor is a folder without event files
+    slept = []
+    monkeypatch.setattr(time, "sleep", slept.append)
+    (tmp_path / f"events.out.tfevents.{now + 3600:010d}.~.1.7").write_bytes(b"")
+    after_event_files(str(tmp_path))
+    (tmp_path / "empty").mkdir()
+    after_event_files(str(tmp_path / "empty"))
+    assert slept == []

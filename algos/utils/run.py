@@ -141,6 +141,18 @@ def open_run_dir(args: RunArgs, algo: str, risk_param: Optional[float]) -> str:
     return run_dir
 
 
+def after_event_files(run_dir: str) -> None:
+    """Wait (a second at most) until the clock has left the second every TensorBoard event file in
+    run_dir is named at, so that a resumed run's file is read after them. TensorBoard reads a folder's
+    files in name order, events.out.tfevents.<second>.<host>.<pid>.<n>: named in the same second and
+    the same process, the resumed run's "...10" sorts before the stopped run's "...9", its purge_step
+    hides nothing, and the stopped run's events come last (a resume test did this on a fast machine)."""
+    named = [name.split(".")[3] for name in os.listdir(run_dir) if name.startswith("events.out.tfevents.")]
+    latest = max((int(second) for second in named if second.isdigit()), default=None)
+    if latest is not None and 0 < latest + 1 - time.time() <= 1:  # not for a file dated ahead by a skewed clock
+        time.sleep(latest + 1 - time.time())
+
+
 class NonFiniteFlag:
     """The first step whose losses were not all finite, kept on the training device: recording costs
     no host-device synchronisation; `check` reads it (at logging, evaluation and checkpoint steps)."""
@@ -226,6 +238,8 @@ class Run:
             json.dump({**asdict(args), "risk_param": self.risk_param, "algo": self.algo, "device": str(device)}, f, indent=2)
         self.tracker = start_tracking(args, self.algo, self.dir) if args.track else None
         # purge_step hides TensorBoard events a killed run wrote after its checkpoint
+        if self.start_step:
+            after_event_files(self.dir)
         self.writer = SummaryWriter(self.dir, purge_step=self.start_step + 1 if self.start_step else None)
         self.eval_file, self.eval_csv, kept_rows = open_resumed_csv(
             os.path.join(self.dir, "eval.csv"), ["step", "mean_return", "std_return", "wall_time"], self.start_step)
