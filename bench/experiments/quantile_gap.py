@@ -64,7 +64,7 @@ REUSED = [
     ("fqf", "docs/figures/hopper50k_lr3e-4/runs.csv", "algo", "sac_fqf"),
 ]
 SAC_REUSED = ("docs/figures/baselines/hopper/peers.csv", "sac")  # sac.py at 3e-4, seeds 1-3 (baselines.md)
-# The comparisons the page's rules decide by, each written before its runs: (rung, the rung it is tested
+# The comparisons the page's rules decide by, each written before its runs ended: (rung, the rung it is tested
 # against, the side the rule asks about). A rank test, not the bootstrap: 3 or 5 runs a side are too few
 # for a bootstrap interval to mean much, and the exact test over every split of the pooled scores needs no model
 DECIDED = [("fqf_frozen", "iqn_fixed", "below"), ("fqf_frozen", "fqf", "above"),
