@@ -6,6 +6,7 @@ run's --resume. Each script's own flags and its command line: tests/test_errors.
 import json
 import math
 import sys
+import time
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -288,8 +289,6 @@ def test_a_resumed_runs_event_file_is_read_after_the_stopped_runs(tmp_path, monk
     """TensorBoard reads a folder's event files in name order: a file named in this very second, by
     a host name that sorts after any (~), would come after a new writer's file of the same second;
     after_event_files waits into the next second, so the new file sorts last."""
-    import time
-
     from torch.utils.tensorboard import SummaryWriter
 
     now = int(time.time())

@@ -149,8 +149,9 @@ def after_event_files(run_dir: str) -> None:
     hides nothing, and the stopped run's events come last (a resume test did this on a fast machine)."""
     named = [name.split(".")[3] for name in os.listdir(run_dir) if name.startswith("events.out.tfevents.")]
     latest = max((int(second) for second in named if second.isdigit()), default=None)
-    if latest is not None and 0 < latest + 1 - time.time() <= 1:  # not for a file dated ahead by a skewed clock
-        time.sleep(latest + 1 - time.time())
+    wait = latest + 1 - time.time() if latest is not None else 0
+    if 0 < wait <= 1:  # not for a file dated ahead by a skewed clock
+        time.sleep(wait)
 
 
 class NonFiniteFlag:
