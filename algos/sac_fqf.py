@@ -12,10 +12,10 @@ Q(s, a) = sum_i (tau_{i+1} - tau_i) F^-1(tau_hat_i). The FPN follows the 1-Wasse
 Choices the paper leaves open, and ours (one line of why each):
 - Twin-critic target: per sample, the critic whose FQF Q is lower supplies all target atoms (its N
   quantile values): the distributional clipped double-Q, so the target stays one distribution.
-- Target fractions: each target critic at the fractions its (online) FPN proposes now for (s', a'),
-  from the target critic's features: the fractions of the state-action the atoms describe. FQF's
-  Algorithm 1 uses (s, a)'s: with twin critics twice the target evaluations, and Z(s', a') read at
-  another state-action's fractions.
+- Target fractions: `--target-fractions next` (default), each target critic at the fractions its
+  (online) FPN proposes for (s', a'), those of the state-action its atoms describe; `shared`, FQF's
+  Algorithm 1: at the online critic's own tau_hat of (s, a), both target critics read at critic c's
+  fractions and the lower Q of the two there supplying c's atoms (clipped double-Q, per critic).
 - Target atoms: the N target quantiles, equally weighted (as FQF and the paper); unequal fractions
   then make a biased target, so `--target-atom-weights width` weights atom j by its step's width
   tau'_{j+1} - tau'_j: the target critic's staircase (docs/results/fraction-sampling.md).
@@ -32,8 +32,7 @@ Choices the paper leaves open, and ours (one line of why each):
   paper's 3136 is the Atari conv-feature size), phi(tau) = ReLU(W cos(pi i tau) + b), i < 64,
   merged by a Hadamard product right before the last layer (E -> 1): only the embedding and that
   layer run per fraction, four times per update (target, loss, inner fractions, actor): FQF's cost.
-  `--merge-hidden-dim H`: IQN's own order instead, a ReLU layer of H units between the merge and
-  the output (B x N x E x H more multiply-adds a pass), to tell what the merge's place costs.
+  `--merge-hidden-dim H`: IQN's own order, a ReLU layer of H units between merge and output.
 - Hidden width 256 (the paper's 265: a typo); one learning rate (paper: 5e-4) for critic, actor and
   entropy coefficient, as SB3; updates every step, polyak 0.005, log std in [-20, 2]: SB3's SAC;
   the FPN: RMSprop (alpha 0.95, eps 1e-5, lr 5e-6), the paper's (torch adds eps outside the root).
@@ -97,6 +96,9 @@ class Args(RunArgs):
     """threshold of the quantile Huber loss"""
     entropy_coef: float = 0.05
     """weight of the entropy of the proposed fractions in the FPN's loss (a bonus)"""
+    target_fractions: Literal["next", "shared"] = "next"
+    """where each target critic is read: next (at the fractions its FPN proposes for (s', a')) or shared (at
+    the online critic's own tau_hat of (s, a), FQF's Algorithm 1)"""
     target_atom_weights: Literal["equal", "width"] = "equal"
     """weight of each target atom in the loss: equal (1/N, the published FQF) or width (its step's width
     tau'_{j+1} - tau'_j, the target critic's staircase: under SAC on Hopper it kept the critic from running away
@@ -268,13 +270,30 @@ def lower_critic_atoms(quantiles: torch.Tensor, q_values: torch.Tensor) -> torch
     return quantiles[best, torch.arange(quantiles.shape[1], device=quantiles.device)]
 
 
+def shared_target_atoms(next_quantiles: torch.Tensor, taus: torch.Tensor) -> torch.Tensor:
+    """`--target-fractions shared` (FQF's Algorithm 1): online critic c's target atoms are read at c's
+    own fractions of (s, a); of the target critics, the one whose Q at c's staircase is lower supplies them:
+
+        Q'_kc = sum_i (tau_c,i+1 - tau_c,i) F'^-1_k(s', a', tau_hat_c,i),   k* = argmin_k Q'_kc
+        atoms_c = F'^-1_k*(s', a', tau_hat_c)
+
+    next_quantiles (C', B, C * N): target critic k at every online critic's tau_hat, critic c's in
+    [c N, (c + 1) N); taus (C, B, N+1): the online critics' fractions -> (C, B, N).
+    """
+    critics, rows, n = taus.shape[0], taus.shape[1], taus.shape[2] - 1
+    per_row = next_quantiles.reshape(-1, rows * critics, n)  # (C', B * C, N): row b * C + c
+    row_taus = taus.transpose(0, 1).flatten(0, 1)  # (B * C, N+1): critic c's fractions of row b
+    atoms = lower_critic_atoms(per_row, fqf_q_value(row_taus, per_row))  # (B * C, N)
+    return atoms.view(rows, critics, n).transpose(0, 1)
+
+
 def bellman_target(rewards, terminated, next_atoms, next_log_prob, alpha, gamma: float):
     """Soft distributional Bellman target, one per target atom:
 
         T_j = r + gamma * (1 - terminated) * (Z'_j - alpha * log pi(a'|s'))
 
-    rewards (B,), terminated (B,) in {0, 1}, next_atoms (B, M), next_log_prob (B,), alpha scalar
-    -> (B, M). Only `terminated` stops bootstrapping: a time-limit end bootstraps.
+    rewards (B,), terminated (B,) in {0, 1}, next_atoms (B, M) (or (C, B, M): a target per critic), next_log_prob (B,),
+    alpha scalar -> (B, M) (or (C, B, M)). Only `terminated` stops bootstrapping: a time-limit end bootstraps.
     """
     soft_atoms = next_atoms - alpha * next_log_prob.unsqueeze(-1)
     return rewards.unsqueeze(-1) + gamma * (1 - terminated.unsqueeze(-1)) * soft_atoms
@@ -474,20 +493,25 @@ def train(args: Args) -> dict:
         """One step of the critics (Adam, quantile Huber loss) and of the FPNs (RMSprop, fraction loss)
         -> (critic loss, fraction loss, the inner fractions (C, B, N-1), logged values)."""
         alpha = log_alpha.exp().detach()
-        with torch.no_grad():
-            next_actions, next_log_prob = actor(next_obs)
-            # each target critic at the fractions its FPN proposes for (s', a')
-            next_features = critic_target.state_action_features(next_obs, next_actions)  # (C, B, E)
-            next_taus, _ = fpn(next_features)  # (C, B, N+1)
-            next_quantiles = critic_target(next_features, midpoint_fractions(next_taus))  # (C, B, N)
-            next_q = fqf_q_value(next_taus, next_quantiles)  # (C, B)
-            next_atoms = lower_critic_atoms(next_quantiles, next_q)
-            # `width`: each atom weighs its step's width, taken from the critic that supplies the atoms
-            atom_weights = lower_critic_atoms(fraction_widths(next_taus), next_q) if args.target_atom_weights == "width" else None
-            target = bellman_target(rewards, terminated, next_atoms, next_log_prob, alpha, args.gamma)
         features = critic.state_action_features(obs, actions)  # (C, B, E)
         taus, entropy = fpn(features)  # (C, B, N+1), (C, B); the FPN sees the features detached
         tau_hats = midpoint_fractions(taus).detach()
+        with torch.no_grad():
+            next_actions, next_log_prob = actor(next_obs)
+            next_features = critic_target.state_action_features(next_obs, next_actions)  # (C, B, E)
+            if args.target_fractions == "next":  # each target critic at the fractions its FPN proposes for (s', a')
+                next_taus, _ = fpn(next_features)  # (C, B, N+1)
+                next_quantiles = critic_target(next_features, midpoint_fractions(next_taus))  # (C, B, N)
+                next_q = fqf_q_value(next_taus, next_quantiles)  # (C, B)
+                next_atoms = lower_critic_atoms(next_quantiles, next_q)  # (B, N)
+                next_widths = lower_critic_atoms(fraction_widths(next_taus), next_q)  # (B, N): of the atoms' steps
+            else:  # `shared`: every target critic at each online critic's tau_hat of (s, a), all C N in one pass
+                at_online = tau_hats.transpose(0, 1).flatten(1).expand(args.n_critics, -1, -1)  # (C, B, C * N)
+                next_atoms = shared_target_atoms(critic_target(next_features, at_online), taus.detach())  # (C, B, N)
+                next_widths = fraction_widths(taus.detach())  # (C, B, N)
+            # `width`: each atom weighs its step's width
+            atom_weights = next_widths if args.target_atom_weights == "width" else None
+            target = bellman_target(rewards, terminated, next_atoms, next_log_prob, alpha, args.gamma)
         quantiles = critic(features, tau_hats)  # (C, B, N)
         # the sum over critics of each critic's loss: the function averages over its leading dims
         critic_loss = quantile_huber_loss(quantiles, target, tau_hats, args.kappa, huber_terms, atom_weights) * args.n_critics

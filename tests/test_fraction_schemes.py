@@ -4,7 +4,9 @@ IQN draws its fractions per row: each transition of the batch has N fractions of
 schemes: `per-row` (exactly that), `pool` (each row its own N of a fresh stratified pool of P,
 the default) and `shared` (one set for the whole batch, kept for comparison).
 FQF's target atoms can weigh 1/N each (`equal`) or the width of their step (`width`): with
-`width` the target is the staircase distribution of the target critic.
+`width` the target is the staircase distribution of the target critic. FQF's target critics can be
+read at the fractions proposed for (s', a') (`--target-fractions next`) or at the prediction's own
+tau_hat of (s, a) (`shared`, FQF's Algorithm 1; issue 37).
 """
 
 import json
@@ -243,6 +245,7 @@ def test_equal_weights_are_the_default_loss(name):
     ("sac_iqn", dict(fraction_sampling="pool", fraction_pool=16)), ("sac_iqn", dict(fraction_sampling="fixed")),
     ("td3_iqn", dict(fraction_sampling="fixed")), ("sac_iqn", dict(target_policy_fractions="fixed")),
     ("td3_fqf", dict(target_atom_weights="width")), ("sac_fqf", dict(target_atom_weights="width")),
+    ("td3_fqf", dict(target_fractions="shared")), ("sac_fqf", dict(target_fractions="shared", target_atom_weights="width")),
 ])
 def test_flags_parse_run_and_are_recorded(name, flags, tmp_path):
     """The flags as the command line gives them (tyro, as main() reads them), then a run with them."""
@@ -260,7 +263,8 @@ def test_flags_parse_run_and_are_recorded(name, flags, tmp_path):
 
 
 @pytest.mark.parametrize("name,flag,value", [("sac_iqn", "--fraction-sampling", "rows"),
-                                             ("sac_fqf", "--target-atom-weights", "widths")])
+                                             ("sac_fqf", "--target-atom-weights", "widths"),
+                                             ("td3_fqf", "--target-fractions", "same")])
 def test_unknown_choice_is_refused(name, flag, value, capsys):
     """tyro refuses a value outside the choices (its own message, exit 2), before any run starts."""
     import tyro
@@ -371,3 +375,67 @@ def test_fqf_at_equal_fractions_is_the_implicit_critic_at_fixed_ones(base):
     loss_iqn, loss_fqf = (m.quantile_huber_loss(predicted, target, taus, 1.0) for m in (iqn, fqf))
     assert loss_fqf.item() == loss_iqn.item() and loss_iqn.item() > 0
     assert torch.equal(*(torch.autograd.grad(loss, predicted)[0] for loss in (loss_iqn, loss_fqf)))
+
+
+# ---------------------------------------------------------------------------------------------
+# --target-fractions shared: FQF's Algorithm 1, the target read at the prediction's fractions (issue 37)
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", FQF_NAMES)
+def test_shared_target_atoms_by_hand(name):
+    """Per online critic c, the target critic whose Q at c's staircase is lower supplies c's atoms."""
+    m = load_algo(name)
+    taus = torch.tensor([[[0.0, 0.25, 1.0]], [[0.0, 0.5, 1.0]]])  # (C, B, N+1) = (2, 1, 3)
+    # (C', B, C * N): target critic k at critic 0's tau_hat (first 2), then at critic 1's
+    next_quantiles = torch.tensor([[[1.0, 3.0, 2.0, 4.0]], [[0.0, 5.0, 1.0, 2.0]]])
+    # critic 0: Q'_0 = 0.25 * 1 + 0.75 * 3 = 2.5 < Q'_1 = 0.75 * 5 = 3.75 -> target critic 0's [1, 3];
+    # critic 1: Q'_0 = 0.5 * 2 + 0.5 * 4 = 3 > Q'_1 = 0.5 * 1 + 0.5 * 2 = 1.5 -> target critic 1's [1, 2]
+    atoms = m.shared_target_atoms(next_quantiles, taus)
+    assert atoms.shape == (2, 1, 2)
+    assert atoms.tolist() == [[[1.0, 3.0]], [[1.0, 2.0]]]
+    # rows stay apart: a batch of two rows is each row's own answer
+    torch.manual_seed(0)
+    taus = torch.sort(torch.rand(2, 2, 4), -1).values
+    taus[..., 0], taus[..., -1] = 0, 1
+    quantiles = torch.randn(2, 2, 6)  # (C', B, C * N)
+    both = m.shared_target_atoms(quantiles, taus)
+    for b in range(2):
+        torch.testing.assert_close(both[:, b:b + 1], m.shared_target_atoms(quantiles[:, b:b + 1], taus[:, b:b + 1]),
+                                   rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("name", FQF_NAMES)
+@pytest.mark.parametrize("target_fractions", ["shared", "next"])
+def test_shared_target_is_read_at_the_predictions_fractions(name, target_fractions, tmp_path, monkeypatch):
+    """Under `shared` every evaluation of the target critics reads, for online critic c, exactly c's
+    tau_hat of (s, a), the fractions its prediction is trained at, bit for bit, for every target critic;
+    under `next` (the check can fail) the target reads fractions of its own."""
+    m = load_algo(name)
+    calls, forward = [], m.ImplicitQuantileCritics.forward
+
+    def recording(self, features, taus):
+        params = list(self.parameters())
+        kind = "frozen" if not params else ("online" if params[0].requires_grad else "target")
+        calls.append((kind, taus.detach().clone()))
+        return forward(self, features, taus)
+
+    monkeypatch.setattr(m.ImplicitQuantileCritics, "forward", recording)
+    steps, starts, critics, n, rows = 60, 50, 2, 5, 32
+    train_in_process(m, dict(tiny_for(name), env="Pendulum-v1", total_timesteps=steps, learning_starts=starts,
+                             eval_freq=steps, n_quantiles=n, target_fractions=target_fractions,
+                             output_dir=str(tmp_path), run_name="run"))
+    targets = [i for i, (kind, _) in enumerate(calls) if kind == "target"]
+    assert len(targets) == steps - starts  # one target evaluation per update
+    for i in targets:
+        (kind, target_taus), (next_kind, predicted) = calls[i], calls[i + 1]
+        assert next_kind == "online" and predicted.shape == (critics, rows, n)  # the prediction's tau_hat
+        if target_fractions == "next":
+            assert target_taus.shape == (critics, rows, n) and not torch.equal(target_taus, predicted)
+            continue
+        assert target_taus.shape == (critics, rows, critics * n)
+        per_critic = target_taus.view(critics, rows, critics, n)  # [k, b, c]: target k at critic c's
+        for k in range(critics):
+            for c in range(critics):
+                assert torch.equal(per_critic[k, :, c], predicted[c])
+        assert not torch.equal(predicted[0], predicted[1])  # the critics' fractions differ: each its own
