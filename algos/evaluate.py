@@ -29,16 +29,30 @@ writes with moviepy, which writes through imageio-ffmpeg: its PyPI wheel carries
 binary, so no system ffmpeg is needed
 (requirements.txt pins moviepy 2.2.1, the release gymnasium 1.4's RecordVideo is written against;
 it caps pillow below 12, hence pillow 11.3.0). Pendulum-v1 and the other classic-control tasks
-render with pygame, which is not a requirement: pip install pygame to record them.
+render with pygame (in requirements.txt; offscreen: SDL's dummy video driver, no display needed).
 
-Bad input (no model.pt, a corrupt one, an unknown algorithm, --episodes below 1) stops with one line
-`error: ...` on stderr and exit status 2.
+What the critic believes (utils/distribution.py): --distribution, with --video, draws beside each
+frame a panel of the critic's return distribution Z(s_t, a_t) (its staircase quantile function, Q)
+and the discounted return that actually followed from that step; --distribution-plot FILE.png draws
+the first episode as a fan chart (bands between symmetric quantiles of Z over the steps, Q, the
+return) and prints the share of steps whose return fell inside the central 50% and 90% bands. The
+critic predicts the return of the policy its target describes, so with either flag the episodes are
+acted by that policy (SAC: the stochastic actor, the return with its -alpha log pi terms; TD3: the
+target actor with its smoothing noise; torch seeded with SEED), not the deterministic actor, and the
+rollout goes on past a time limit, unrecorded, to finish the returns, as calibration's does.
+
+    python algos/evaluate.py runs/<run> --episodes 1 --video videos/ --distribution --distribution-plot fan.png
+
+Bad input (no model.pt, a corrupt one, an unknown algorithm, --episodes below 1, --distribution
+without --video, a plot path in a folder that does not exist, a model.pt made before it carried what
+the pictures need) stops with one line `error: ...` on stderr and exit status 2.
 """
 
 import argparse
 import importlib.util
 import json
 import math
+import os
 import re
 import sys
 import warnings
@@ -71,6 +85,12 @@ def parse_args(argv):
     p.add_argument("run", metavar="RUN", help="a run folder (with model.pt) or a model.pt file")
     p.add_argument("--episodes", type=int, default=5, help="deterministic episodes (default: 5)")
     p.add_argument("--video", metavar="DIR", help="record each episode as DIR/<algo>-episode-<i>.mp4")
+    p.add_argument("--distribution", action="store_true",
+                   help="with --video: beside each frame, the critic's return distribution at that step's (s, a) "
+                        "and the return that followed (the episodes acted by the policy the critic's target describes)")
+    p.add_argument("--distribution-plot", metavar="FILE", type=Path,
+                   help="the first episode as a fan chart of the critic's quantiles over the steps, with the return "
+                        "that followed (a PNG); prints the share of steps inside the central 50%% and 90%% bands")
     p.add_argument("--seed", type=int, default=None,
                    help="the evaluation environment is reset once with SEED + 10000 before the episodes, "
                         "as train() does; default: the run's --seed (config.json), which gives the "
@@ -81,6 +101,10 @@ def parse_args(argv):
     args = p.parse_args(argv)
     if args.episodes < 1:
         raise UserError(f"--episodes must be at least 1, got {args.episodes}")
+    if args.distribution and not args.video:
+        raise UserError("--distribution draws beside the video's frames: give --video DIR too (or --distribution-plot FILE)")
+    if args.distribution_plot is not None and not args.distribution_plot.resolve().parent.is_dir():
+        raise UserError(f"--distribution-plot: no folder {str(args.distribution_plot.parent)!r} to write {args.distribution_plot.name!r} into")
     return args
 
 
@@ -147,6 +171,8 @@ def make_env(env_id: str, video_dir, config=None):
     from utils.envs import make_env as make_script_env
 
     noise = {name: (config or {}).get(name, 0.0) for name in NOISE_FLAGS}
+    if video_dir is not None:  # pygame (classic control's renderer) would look for a display, and print
+        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # 'error: XDG_RUNTIME_DIR ...' where there is none
     try:
         return make_script_env(env_id, render_mode=None if video_dir is None else "rgb_array", **noise)
     except ScriptError as e:
@@ -186,6 +212,47 @@ def run_episodes(actor, env, episodes: int, seed: int, device, video_dir=None, a
     return results
 
 
+def run_distribution_episodes(script, model, env, args, seed, device, video_dir, algo, env_id):
+    """Episodes acted by the target policy, with the critic's Z(s_t, a_t) at every step (utils/distribution.py):
+    the MP4s with their panels (--distribution), the first episode's fan chart (--distribution-plot)."""
+    import torch
+
+    from utils import distribution as dist
+
+    try:
+        critic_distribution, target_policy = dist.distribution_hooks(script, algo, model, device)
+    except dist.MissingModelField as e:
+        raise UserError(f"the model.pt of {algo} lacks {e}, which the distribution pictures need (it was made "
+                        f"before model.pt carried them): train it again, or --resume it to an evaluation") from None
+    except (RuntimeError, TypeError, KeyError) as e:
+        raise UserError(f"the critic in model.pt does not fit {algo}'s: {str(e).splitlines()[0][:200]}") from None
+    env.reset(seed=seed + EVAL_SEED_OFFSET)  # as run_episodes
+    torch.manual_seed(seed)  # the target policy's noise
+    record = args.distribution and video_dir is not None
+    if record:
+        video_dir.mkdir(parents=True, exist_ok=True)
+    fps = env.metadata.get("render_fps", 30)
+    results = []
+    for i in range(args.episodes):
+        episode = dist.act_episode(env, critic_distribution, target_policy, model["gamma"], device, render=record)
+        if record:
+            dist.write_distribution_video(episode, str(video_dir / f"{algo}-episode-{i}.mp4"), fps, algo)
+        if i == 0 and args.distribution_plot is not None:
+            one_atom = episode.atoms.shape[1] == 1
+            title = (f"{algo} on {env_id}: Z(s_t, a_t) over one episode, acted by the policy its target describes"
+                     + (" (an expected-value critic: Q alone)" if one_atom else ""))
+            shares = dist.fan_chart(episode, str(args.distribution_plot), title)
+            if not one_atom:
+                print("episode 0: the return fell inside the central " +
+                      ", ".join(f"{band:.0%} band at {share:.1%} of the {episode.length} steps" for band, share in shares.items()))
+            print(f"fan chart in {args.distribution_plot}")
+        episode.frames = None
+        results.append((episode.env_return, episode.length))
+    env.close()
+    print("(episodes acted by the policy the critic's target describes, not the deterministic actor)")
+    return results
+
+
 def main(argv=None) -> int:
     try:
         args = parse_args(sys.argv[1:] if argv is None else argv)
@@ -214,7 +281,10 @@ def main(argv=None) -> int:
             env.close()
             raise UserError(f"{env_id} has observations {env.observation_space.shape} and actions "
                             f"{env.action_space.shape}; the model was trained on {model['obs_dim']} and {model['act_dim']}")
-        results = run_episodes(actor, env, args.episodes, seed, device, video_dir, algo)
+        if args.distribution or args.distribution_plot is not None:
+            results = run_distribution_episodes(script, model, env, args, seed, device, video_dir, algo, env_id)
+        else:
+            results = run_episodes(actor, env, args.episodes, seed, device, video_dir, algo)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

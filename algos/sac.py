@@ -208,8 +208,8 @@ def train(args: Args) -> dict:
 
     start_step = run.resume(dict(actor=actor, critic=critic, critic_target=critic_target, actor_opt=actor_opt,
                                  critic_opt=critic_opt, rb=rb, alpha_opt=alpha_opt), log_alpha=log_alpha)
-    run.model = dict(hidden_dim=args.hidden_dim, n_critics=args.n_critics,
-                     actor=actor, critic=critic)  # model.pt: what algos/evaluate.py rebuilds them from
+    run.model = dict(hidden_dim=args.hidden_dim, n_critics=args.n_critics,  # model.pt: what algos/evaluate.py rebuilds from
+                     actor=actor, critic=critic, log_alpha=log_alpha)
     writer, nonfinite = run.writer, run.nonfinite
 
     # The update: three plain functions of the method, compiled whole under --compile (on a GPU each

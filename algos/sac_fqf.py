@@ -478,9 +478,9 @@ def train(args: Args) -> dict:
     start_step = run.resume(dict(actor=actor, critic=critic, critic_target=critic_target, actor_opt=actor_opt,
                                  critic_opt=critic_opt, rb=rb, alpha_opt=alpha_opt,
                                  fpn=fpn, fpn_opt=fpn_opt), log_alpha=log_alpha)
-    run.model = dict(hidden_dim=args.hidden_dim, n_quantiles=args.n_quantiles, n_critics=args.n_critics,
+    run.model = dict(hidden_dim=args.hidden_dim, n_quantiles=args.n_quantiles, n_critics=args.n_critics,  # model.pt: what algos/evaluate.py rebuilds from
                      embedding_dim=args.embedding_dim, n_cosines=args.n_cosines,
-                     merge_hidden_dim=args.merge_hidden_dim, actor=actor, critic=critic, fpn=fpn)  # model.pt: what algos/evaluate.py rebuilds them from
+                     merge_hidden_dim=args.merge_hidden_dim, actor=actor, critic=critic, fpn=fpn, log_alpha=log_alpha)
     writer, nonfinite, risk_param = run.writer, run.nonfinite, run.risk_param
 
     # The update: three plain functions of the method, compiled whole under --compile (on a GPU each

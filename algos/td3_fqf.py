@@ -471,9 +471,10 @@ def train(args: Args) -> dict:
     start_step = run.resume(dict(actor=actor, critic=critic, critic_target=critic_target, actor_opt=actor_opt,
                                  critic_opt=critic_opt, rb=rb, actor_target=actor_target,
                                  fpn=fpn, fpn_opt=fpn_opt))
-    run.model = dict(hidden_dim=args.hidden_dim, n_quantiles=args.n_quantiles, n_critics=args.n_critics,
+    run.model = dict(hidden_dim=args.hidden_dim, n_quantiles=args.n_quantiles, n_critics=args.n_critics,  # model.pt: what algos/evaluate.py rebuilds from
                      embedding_dim=args.embedding_dim, n_cosines=args.n_cosines,
-                     merge_hidden_dim=args.merge_hidden_dim, actor=actor, critic=critic, fpn=fpn)  # model.pt: what algos/evaluate.py rebuilds them from
+                     merge_hidden_dim=args.merge_hidden_dim, actor=actor, critic=critic, fpn=fpn,
+                     actor_target=actor_target, policy_noise=args.policy_noise, noise_clip=args.noise_clip)
     writer, nonfinite, risk_param = run.writer, run.nonfinite, run.risk_param
 
     # The update: three plain functions of the method, compiled whole under --compile (on a GPU each

@@ -276,8 +276,9 @@ def train(args: Args) -> dict:
 
     start_step = run.resume(dict(actor=actor, critic=critic, critic_target=critic_target, actor_opt=actor_opt,
                                  critic_opt=critic_opt, rb=rb, actor_target=actor_target))
-    run.model = dict(hidden_dim=args.hidden_dim, n_quantiles=args.n_quantiles, n_critics=args.n_critics,
-                     actor=actor, critic=critic)  # model.pt: what algos/evaluate.py rebuilds them from
+    run.model = dict(hidden_dim=args.hidden_dim, n_quantiles=args.n_quantiles, n_critics=args.n_critics,  # model.pt: what algos/evaluate.py rebuilds from
+                     actor=actor, critic=critic,
+                     actor_target=actor_target, policy_noise=args.policy_noise, noise_clip=args.noise_clip)
     writer, nonfinite = run.writer, run.nonfinite
 
     # The update: three plain functions of the method, compiled whole under --compile (on a GPU each

@@ -189,6 +189,26 @@ def run_evaluate():
     return lambda *argv: _run_python(REPO_ROOT / "algos" / "evaluate.py", argv)
 
 
+@pytest.fixture
+def evaluate_here(capsys):
+    """evaluate_here(*argv): algos/evaluate.py's main(argv) in this process, as a CompletedProcess (its
+    return value the exit status). The checks of what evaluate computes and refuses need no process of
+    their own (each costs the ~3 s of importing torch); one run, a refusal and the video stay real ones."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("evaluate_in_process", REPO_ROOT / "algos" / "evaluate.py")
+    evaluate = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(evaluate)
+
+    def run(*argv):
+        capsys.readouterr()
+        code = evaluate.main([str(a) for a in argv])
+        out, err = capsys.readouterr()
+        return subprocess.CompletedProcess(["evaluate.py", *argv], code, out, err)
+
+    return run
+
+
 def load_bench(name: str):
     """bench.<name> (e.g. "plots.plot"), imported as its package imports it, the project root on sys.path."""
     if str(REPO_ROOT) not in sys.path:

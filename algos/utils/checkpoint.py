@@ -52,6 +52,14 @@ def cpu_state(module) -> dict:
     return {k: v.detach().cpu() for k, v in module.state_dict().items()}
 
 
+def saved(value):
+    """A model.pt field as saved: a module's state_dict or a tensor on the CPU, detached (SAC's log alpha
+    is read as a number); anything else as it is."""
+    if isinstance(value, torch.nn.Module):
+        return cpu_state(value)
+    return value.detach().cpu() if isinstance(value, torch.Tensor) else value
+
+
 def open_resumed_csv(path: str, header: list, start_step: int):
     """A CSV log (eval.csv, calibration.csv) opened for writing, with its header and the rows a
     resumed run wrote up to its checkpoint's step -> (file, writer, those rows)."""

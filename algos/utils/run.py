@@ -38,7 +38,7 @@ from tqdm import tqdm
 
 from tasks.stochastic import NOISE_FLAGS
 from utils import checks
-from utils.checkpoint import (cpu_state, load_checkpoint, open_resumed_csv, rng_state, save_atomic, set_capturable,
+from utils.checkpoint import (load_checkpoint, saved, open_resumed_csv, rng_state, save_atomic, set_capturable,
                               set_rng_state)
 from utils.checks import UserError
 from utils.envs import check_renders, evaluate, make_env
@@ -296,7 +296,7 @@ class Run:
         save_atomic({
             "algo": self.algo, "env": self.args.env, "obs_dim": self.env.observation_space.shape[0],
             "act_dim": space.shape[0], "action_low": space.low.tolist(), "action_high": space.high.tolist(),
-            **{key: cpu_state(value) if isinstance(value, torch.nn.Module) else value for key, value in self.model.items()},
+            "gamma": self.args.gamma, **{key: saved(value) for key, value in self.model.items()},
         }, path)
 
     def save_checkpoint(self, step: int):
