@@ -906,3 +906,25 @@ def test_missing_runs_count_a_baseline_once_per_env_and_seed(plot_module, plot_r
     assert (tmp_path / "plots" / "missing.txt").read_text().splitlines() == [
         f"{run_name(folder, 'sac', None, 2)}: not started", f"{run_name(folder, 'sac', None, 3)}: unfinished",
         f"{run_name(folder, 'sac_qr', 7, 3)}: not started", f"{run_name(folder, 'sac_qr', 51, 3)}: not started"]
+
+
+def test_a_sweep_continues_to_a_larger_total(tmp_path, assert_error_exit):
+    """The same command with a larger --total-timesteps continues every finished run of the folder from its
+    last checkpoint (issue 38); a smaller one is refused in one line, and leaves the runs as they were."""
+    args = ["--algos", "td3_qr", "--n-quantiles", "7", "--seeds", "1", *TINY, "--output-dir", tmp_path, "--jobs", "1"]
+    name = run_name(ENV, "td3_qr", 7, 1)
+    first = benchmark(*args, "--total-timesteps", "100", *TINY_SCRIPT_FLAGS)
+    assert first.returncode == 0, first.stdout + first.stderr
+    assert json.loads((tmp_path / name / "summary.json").read_text())["steps"] == 100
+    again = benchmark(*args, "--total-timesteps", "100", *TINY_SCRIPT_FLAGS)
+    assert "1 finished already" in again.stdout
+    longer = benchmark(*args, "--total-timesteps", "200", *TINY_SCRIPT_FLAGS)
+    assert longer.returncode == 0, longer.stdout + longer.stderr
+    assert "0 finished already, 1 to run" in longer.stdout
+    assert json.loads((tmp_path / name / "summary.json").read_text())["steps"] == 200
+    steps = [int(line.split(",")[0]) for line in (tmp_path / name / "eval.csv").read_text().splitlines()[1:]]
+    assert steps == [100, 200]
+    assert json.loads((tmp_path / "sweep.json").read_text())["settings"]["total_timesteps"] == 200
+    fewer = benchmark(*args, "--total-timesteps", "150", *TINY_SCRIPT_FLAGS)
+    assert "is fewer (a larger one continues it)" in assert_error_exit(fewer, 2)
+    assert json.loads((tmp_path / name / "summary.json").read_text())["steps"] == 200

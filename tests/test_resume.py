@@ -93,3 +93,45 @@ def test_resumed_run_is_the_run_that_never_stopped(algo, tiny_args, runs, tmp_pa
     scalars, whole_scalars = read_scalars(tmp_path / "stopped"), read_scalars(whole)
     for tag in ("eval/mean_return", "losses/critic_loss"):
         assert scalars[tag] == whole_scalars[tag], tag
+
+
+# ---------------------------------------------------------------------------------------------
+# A finished run continued to a larger total (issue 38): the longer run, resumed from its checkpoint
+# ---------------------------------------------------------------------------------------------
+
+
+def eval_rows(run_dir):
+    """eval.csv's (step, mean, std) rows: the wall times differ between any two runs."""
+    with open(os.path.join(run_dir, "eval.csv")) as f:
+        return [line.split(",")[:3] for line in f.read().splitlines()[1:] if line]
+
+
+def test_a_finished_run_continued_is_the_longer_run_resumed(algo, tiny_args, tmp_path):
+    """A run of CHECKPOINT_AT steps, finished, then --resume with --total-timesteps STEPS, is from its
+    last step on the run of STEPS steps interrupted after its checkpoint there and resumed: eval.csv
+    and the final model, bit for bit; its rows up to CHECKPOINT_AT are the short run's. The replay
+    buffer grew from CHECKPOINT_AT to STEPS rows, its contents and order kept."""
+    short = resume_args(tiny_args, tmp_path, "continued")
+    short["total_timesteps"] = CHECKPOINT_AT
+    train_in_process(algo, short)
+    run_dir = tmp_path / "continued"
+    assert (run_dir / "summary.json").exists() and (run_dir / "checkpoint.pt").exists()  # kept: it can go on
+    short_rows = eval_rows(run_dir)
+    kept = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    assert kept["step"] == CHECKPOINT_AT and kept["rb"]["size"] == CHECKPOINT_AT and kept["rb"]["ptr"] == 0  # full
+    result = train_in_process(algo, dict(short, total_timesteps=STEPS, resume=True))
+    assert result["steps"] == STEPS
+
+    stopped = interrupted_run(algo, resume_args(tiny_args, tmp_path, "longer"))  # right after its checkpoint
+    train_in_process(algo, dict(resume_args(tiny_args, tmp_path, "longer"), resume=True))
+
+    continued, longer = eval_rows(run_dir), eval_rows(stopped)
+    assert [int(r[0]) for r in continued] == list(range(EVAL_FREQ, STEPS + 1, EVAL_FREQ))
+    assert continued[: len(short_rows)] == short_rows
+    assert continued == longer
+    a = torch.load(run_dir / "model.pt", weights_only=True)
+    b = torch.load(os.path.join(stopped, "model.pt"), weights_only=True)
+    for (path, x), (_, y) in zip(tensors(a, "model"), tensors(b, "model")):
+        assert torch.equal(x, y), path
+    final = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    assert final["rb"]["size"] == STEPS and torch.equal(final["rb"]["obs"][:CHECKPOINT_AT], kept["rb"]["obs"])

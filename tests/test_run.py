@@ -309,3 +309,42 @@ def test_a_resumed_runs_event_file_is_read_after_the_stopped_runs(tmp_path, monk
     (tmp_path / "empty").mkdir()
     after_event_files(str(tmp_path / "empty"))
     assert slept == []
+
+
+# ---------------------------------------------------------------------------------------------
+# --resume of a finished run with another --total-timesteps (issue 38; the continued run itself:
+# tests/test_resume.py, per script)
+# ---------------------------------------------------------------------------------------------
+
+
+def test_a_finished_run_is_continued_only_to_more_steps(tmp_path, capsys):
+    """Fewer steps than it has: refused in one line, the folder untouched; without its checkpoint
+    (--no-keep-checkpoint): refused likewise; the same total: nothing to do."""
+    from tests.conftest import TINY
+    from utils.checks import UserError
+
+    m = load_algo("td3_qr")
+    args = dict(TINY, env="Pendulum-v1", total_timesteps=120, eval_freq=60, output_dir=str(tmp_path), run_name="run")
+    first = train_in_process(m, args)
+    summary = (tmp_path / "run" / "summary.json").read_text()
+    assert train_in_process(m, dict(args, resume=True)) == first  # the same total: finished already
+    with pytest.raises(UserError, match="has 120 steps already: --total-timesteps 60 would be fewer"):
+        train_in_process(m, dict(args, total_timesteps=60, resume=True))
+    assert (tmp_path / "run" / "summary.json").read_text() == summary and (tmp_path / "run" / "checkpoint.pt").exists()
+    train_in_process(m, dict(args, run_name="bare", keep_checkpoint=False))
+    assert not (tmp_path / "bare" / "checkpoint.pt").exists()
+    with pytest.raises(UserError, match="without its checkpoint.pt .* cannot be continued"):
+        train_in_process(m, dict(args, run_name="bare", total_timesteps=240, resume=True))
+    assert (tmp_path / "bare" / "summary.json").exists()
+
+
+def test_calibration_freq_calibrates_at_its_multiples(tmp_path):
+    """--calibration-freq 200 with evaluations every 100 steps: calibration.csv has the rows of 200 and 400."""
+    from tests.conftest import TINY
+
+    m = load_algo("sac_qr")
+    train_in_process(m, dict(TINY, env="Pendulum-v1", total_timesteps=400, eval_freq=100, calibration_episodes=1,
+                             calibration_freq=200, output_dir=str(tmp_path), run_name="run"))
+    rows = (tmp_path / "run" / "calibration.csv").read_text().splitlines()[1:]
+    assert [int(r.split(",")[0]) for r in rows] == [200, 400]
+    assert len((tmp_path / "run" / "eval.csv").read_text().splitlines()) == 1 + 4

@@ -39,9 +39,16 @@ class ReplayBuffer:
         return {"ptr": self.ptr, "size": self.size, **dict(zip(self.FIELDS, filled))}
 
     def load_state_dict(self, state):
+        """The saved rows into this buffer; a larger one (a finished run continued to a larger total) keeps
+        them in their order, oldest first, and fills on after them."""
         self.ptr, self.size = state["ptr"], state["size"]
-        columns = [state[key].reshape(self.size, -1) for key in self.FIELDS]
-        self.data[: self.size] = torch.cat(columns, dim=-1).to(self.data.device)
+        if self.size > self.capacity:
+            raise ValueError(f"a checkpoint of {self.size} transitions does not fit a buffer of {self.capacity}")
+        rows = torch.cat([state[key].reshape(self.size, -1) for key in self.FIELDS], dim=-1)
+        if self.size < self.capacity and self.size and self.ptr < self.size:  # saved full at a smaller capacity
+            rows = torch.cat([rows[self.ptr:], rows[: self.ptr]])  # unrolled: oldest first (ptr 0: as it was)
+            self.ptr = self.size
+        self.data[: self.size] = rows.to(self.data.device)
 
     def sample(self, batch_size):
         idx = torch.randint(self.size, (batch_size,), device=self.data.device)

@@ -120,7 +120,8 @@ class Calibration:
         run.on_close(self.close)
 
     def __call__(self, step: int):
-        if not self.episodes:
+        freq = self.run.args.calibration_freq
+        if not self.episodes or (freq and step % freq):  # --calibration-freq: only at its multiples
             return
         device, writer = self.run.device, self.run.writer
         reset_seed = int(self.rng.integers(2**31 - 1))

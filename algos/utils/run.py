@@ -13,10 +13,10 @@ A script's `train(args)` reads, in order:
             ...
             run.evaluate(step, actor)     at evaluation steps: eval.csv, TensorBoard, model.pt
             run.end_step(step)            steps/s, checkpoint.pt every --checkpoint-freq, progress
-    return run.finish()              summary.json; checkpoint.pt removed
+    return run.finish()              summary.json; checkpoint.pt of the last step kept
 
-Outputs of a run folder: config.json, eval.csv, TensorBoard events, model.pt, checkpoint.pt (until
-the run ends), summary.json, calibration.csv/.png (utils.calibration), videos/ (--capture-video).
+Outputs of a run folder: config.json, eval.csv, TensorBoard events, model.pt, checkpoint.pt (the
+last one kept at the end, unless --no-keep-checkpoint), summary.json, calibration.csv/.png (utils.calibration), videos/ (--capture-video).
 """
 
 import contextlib
@@ -76,12 +76,18 @@ class RunArgs:
     """deterministic episodes per evaluation"""
     calibration_episodes: int = 10
     """rollouts per evaluation that the critic's return distribution is compared with (0: off; see docs/features.md)"""
+    calibration_freq: int = 0
+    """calibrate at the evaluations at multiples of this many steps (0: at every evaluation), for long runs"""
     output_dir: str = "runs"
     """folder that holds the run folders"""
     run_name: Optional[str] = None
     """name of this run's folder (default: env__algo__N__seed__time)"""
     resume: bool = False
-    """continue from the run folder's checkpoint.pt if there is one (needs --run-name)"""
+    """continue from the run folder's checkpoint.pt if there is one (needs --run-name); a finished run, with
+    a larger --total-timesteps, continues from its last step"""
+    keep_checkpoint: bool = True
+    """keep checkpoint.pt (the last step's) when the run finishes, so that it can be continued
+    (--no-keep-checkpoint: remove it; it holds the replay buffer, about 4 bytes x (2 obs + act + 2) a step)"""
     checkpoint_freq: int = 50_000
     """write checkpoint.pt (networks, optimisers, replay buffer, RNG states) every this many steps"""
     cuda: bool = True
@@ -110,7 +116,7 @@ class RunArgs:
 def check_run_args(args: RunArgs):
     """RunArgs' flags: a mistake is a UserError, raised before the run folder exists."""
     checks.at_least_one(args, "total_timesteps", "eval_freq", "eval_episodes", "log_freq", "checkpoint_freq", "video_freq")
-    checks.not_negative(args, "threads", "calibration_episodes")
+    checks.not_negative(args, "threads", "calibration_episodes", "calibration_freq")
     checks.finite_not_negative(args, *NOISE_FLAGS)
     if args.sticky_actions >= 1:
         raise UserError(f"--sticky-actions is a probability in [0, 1), got {args.sticky_actions}")
@@ -212,9 +218,32 @@ class Run:
         self.closing, self.tracker, self.tracked_videos, self.writer = [], None, set(), None
         if args.resume and os.path.exists(self.summary_path):
             with open(self.summary_path) as f:
-                self.summary = json.load(f)  # finished already: nothing to do, train returns it
+                summary = json.load(f)
+            if args.total_timesteps == summary["steps"]:  # finished already: nothing to do, train returns it
+                self.summary = summary
+            if args.total_timesteps != summary["steps"] and not self.continues(summary["steps"]):
+                self.summary = summary  # a refusal: the folder is left as it was
+            if self.summary is not None:
+                self.env.close()
+                self.eval_env.close()
+
+    def continues(self, steps: int) -> bool:
+        """--resume of a run that finished at `steps`, with another --total-timesteps: a larger one continues
+        it from its last checkpoint (its summary.json goes: the run is unfinished until it ends again);
+        anything else is refused, before the folder changes."""
+        total = self.args.total_timesteps
+        problem = None
+        if total < steps:
+            problem = f"the run in {self.dir!r} has {steps} steps already: --total-timesteps {total} would be fewer"
+        elif not os.path.exists(self.checkpoint_path):
+            problem = (f"the run in {self.dir!r} finished at {steps} steps without its checkpoint.pt (removed: "
+                       f"--no-keep-checkpoint, or made before runs kept it), so it cannot be continued")
+        if problem:
             self.env.close()
             self.eval_env.close()
+            raise UserError(problem)
+        os.remove(self.summary_path)
+        return True
 
     def resume(self, modules: dict, **tensors) -> int:
         """With --resume and a checkpoint.pt: its state into `modules` (name -> anything with
@@ -333,15 +362,18 @@ class Run:
         return False
 
     def finish(self) -> dict:
-        """summary.json (the final evaluation, where the outputs are); checkpoint.pt removed."""
+        """summary.json (the final evaluation, where the outputs are); checkpoint.pt of the last step, which
+        --resume with a larger --total-timesteps continues from (--no-keep-checkpoint: removed)."""
         args = self.args
         summary = {"final_mean_return": self.last_eval[0], "final_std_return": self.last_eval[1], "run_dir": self.dir,
                    "steps": args.total_timesteps, "wall_time": time.time() - self.started, "algo": self.algo,
                    "env": args.env, "n_quantiles": getattr(args, "n_quantiles", None), "seed": args.seed}
+        if args.keep_checkpoint:  # as a longer run's checkpoint at this step: the random states of its end
+            self.save_checkpoint(args.total_timesteps)
+        elif os.path.exists(self.checkpoint_path):
+            os.remove(self.checkpoint_path)  # model.pt and the logs are what stays (a full buffer is GBs)
         with open(self.summary_path, "w") as f:
             json.dump(summary, f, indent=2)
-        if os.path.exists(self.checkpoint_path):
-            os.remove(self.checkpoint_path)  # finished: model.pt and the logs are what stays (a full buffer is GBs)
         return summary
 
 

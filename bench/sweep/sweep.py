@@ -8,7 +8,9 @@ A sweep is algorithms x environments x numbers of quantiles x seeds; an expected
 its own folder OUTPUT_DIR/<env>__<algo>__N<n>__s<seed>/, a baseline's OUTPUT_DIR/<env>__<algo>__s<seed>/
 (utils.naming.run_name's spelling, without its time stamp; the algorithm's script writes config.json,
 eval.csv, ..., and summary.json when it has finished). The rules, the same locally and on SLURM:
-- a folder with summary.json is a finished run: it is never run again;
+- a folder with summary.json is a finished run: it is never run again, unless the sweep asks for
+  more steps than it has: the same command with a larger --total-timesteps continues every run of
+  the folder from its last checkpoint (a smaller one is refused);
 - every other run is started with --resume: it continues from its checkpoint.pt if it has one, and
   starts fresh if not. So after Ctrl-C, a reboot, or a preempted SLURM task, running the same
   command again picks up exactly what is missing;
@@ -35,6 +37,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Optional
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 if str(REPO_ROOT) not in sys.path:  # run as a file: the project root on the path, for `import bench.*`
@@ -179,10 +182,14 @@ def refused_extra_args(algos: list, extra: list) -> list:
     return refused
 
 
-def run_state(run_dir: Path) -> str:
-    """'finished' (summary.json), 'failed' (failed.json of the last try), 'started' or 'new'."""
-    if (run_dir / "summary.json").exists():
-        return "finished"
+def run_state(run_dir: Path, total_timesteps: Optional[int] = None) -> str:
+    """'finished' (summary.json, of total_timesteps steps when given), 'failed' (failed.json of the last
+    try), 'started' (a folder; a finished run of fewer steps, to continue) or 'new'."""
+    summary = run_dir / "summary.json"
+    if summary.exists():
+        if total_timesteps is None or json.loads(summary.read_text()).get("steps", total_timesteps) >= total_timesteps:
+            return "finished"
+        return "started"
     if (run_dir / "failed.json").exists():
         return "failed"
     return "started" if run_dir.exists() else "new"
@@ -195,9 +202,13 @@ def record_sweep(settings: Settings, runs: list):
     if path.exists():
         with open(path) as f:
             old = json.load(f)
-        if old["settings"] != settings.shared():
+        others = {key: value for key, value in old["settings"].items() if key != "total_timesteps"}
+        if others != {key: value for key, value in settings.shared().items() if key != "total_timesteps"}:
             raise UserError(f"{settings.output_dir} holds a sweep with other settings {old['settings']}, "
                             f"not {settings.shared()}: use another --output-dir")
+        if settings.total_timesteps < old["settings"]["total_timesteps"]:  # a larger total continues the runs
+            raise UserError(f"{settings.output_dir} holds a sweep of {old['settings']['total_timesteps']} steps: "
+                            f"--total-timesteps {settings.total_timesteps} is fewer (a larger one continues it)")
         names = old["runs"] + [name for name in names if name not in old["runs"]]
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".json.tmp")
@@ -348,7 +359,7 @@ def next_gpu(gpus: list, running: list, turn: int) -> int:
 def run_local(runs: list, settings: Settings, jobs: int, threads: int, gpus: list = ()) -> int:
     """Run every unfinished run, `jobs` at a time, spread over `gpus` (gpu_slots) if any.
     Returns the exit status of the sweep."""
-    todo = [run for run in runs if run_state(settings.run_dir(run)) != "finished"]
+    todo = [run for run in runs if run_state(settings.run_dir(run), settings.total_timesteps) != "finished"]
     print(f"{plural(len(runs), 'run')}: {len(runs) - len(todo)} finished already, {len(todo)} to run, "
           f"{jobs} at a time with {threads} torch thread(s) each; outputs in {settings.output_dir}", flush=True)
     if gpus:
@@ -437,7 +448,7 @@ def sbatch_command(args, settings: Settings, n_tasks: int, manifest: Path) -> li
 
 
 def submit_slurm(args, runs: list, settings: Settings) -> int:
-    todo = [run for run in runs if run_state(settings.run_dir(run)) != "finished"]
+    todo = [run for run in runs if run_state(settings.run_dir(run), settings.total_timesteps) != "finished"]
     print(f"{plural(len(runs), 'run')}: {len(runs) - len(todo)} finished already, {len(todo)} to submit", flush=True)
     if not todo:
         return 0
@@ -466,7 +477,7 @@ def slurm_task(manifest: str) -> int:
     settings = Settings(**spec["settings"])
     threads = int(os.environ.get("SLURM_CPUS_PER_TASK", "1"))
     print(f"task {index}: {run.name} on {os.uname().nodename}, {threads} thread(s)", flush=True)
-    if run_state(settings.run_dir(run)) == "finished":
+    if run_state(settings.run_dir(run), settings.total_timesteps) == "finished":
         print("finished already: nothing to do")
         return 0
     lock_fd = lock_run(settings.run_dir(run))
@@ -601,7 +612,7 @@ def main(argv=None) -> int:
             raise UserError("--jobs and --threads must be at least 1")
 
     if args.dry_run:
-        todo = [run for run in runs if run_state(settings.run_dir(run)) != "finished"]
+        todo = [run for run in runs if run_state(settings.run_dir(run), settings.total_timesteps) != "finished"]
         if args.slurm and todo:
             manifest = Path(settings.output_dir) / "slurm" / "MANIFEST.json"
             print("# " + shlex.join(sbatch_command(args, settings, len(todo), manifest)))
