@@ -41,7 +41,7 @@ def test_the_ladder_table_and_the_entropy(tmp_path, monkeypatch):
     earlier = tmp_path / "earlier.csv"
     earlier.write_text("rung,algo,seed,first_return,final_return,score,best_return,best_step,wall_time_s\n"
                        "iqn_fixed,sac_iqn,2,30.5,500.0,400.0,900.0,30000,1800\n")
-    monkeypatch.setattr(gap, "LADDER_RUNS", str(earlier))
+    monkeypatch.setattr(gap, "LADDER_RUNS", [str(earlier)])
     runs = tmp_path / "runs"
     # sac_qr seeds 4 and 5 made here; seeds 1-3 join from docs/figures/hopper50k_lr3e-4/runs.csv
     fake_run(runs / "qr", "sac_qr", 4, [0, 0, 100, 100, 100, 100, 100], alphas=[0.1, 0.05], entropy=-1.5,
@@ -70,7 +70,13 @@ def test_the_ladder_table_and_the_entropy(tmp_path, monkeypatch):
     mechanisms = (tmp_path / "out" / "mechanisms.md").read_text()
     assert "-1.5" in mechanisms and "-12.5" in mechanisms and "-99" not in mechanisms
     # per run, each 10k window from 10k to 50k: the alpha at 41000 and 41100 in the last only
-    assert "| qr seed 4 |  |  | nan nan nan 0.075 | nan nan nan -12.5 |" in mechanisms, mechanisms
+    assert "| qr seed 4 |  |  | nan nan nan 0.075 | nan nan nan -12.5 | no |" in mechanisms, mechanisms
+    # a runaway: the mean predicted quantile above 120, or the calibration bias above +50, over 40001-50000
+    assert gap.runs_away({"values/q_mean": (np.array([45_000, 50_000]), np.array([100.0, 150.0]))}) == "yes"
+    assert gap.runs_away({"values/q_mean": (np.array([30_000, 50_000]), np.array([500.0, 110.0])),
+                          "calibration": (np.array([50_000]), np.array([49.0]))}) == "no"
+    assert gap.runs_away({"calibration": (np.array([50_000]), np.array([51.0]))}) == "yes"
+    assert gap.runs_away({}) == ""
 
 
 def test_the_spread_probe_tells_the_critics_apart(capsys):

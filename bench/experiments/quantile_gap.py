@@ -8,8 +8,9 @@ before (the same code, the same flags, made in another folder) join it from a ru
 `benchmark.sh --plot` (REUSED): their scores only, marked as reused; curves and mechanisms are
 drawn from the runs of DIR alone. Writes into --out:
 
-- runs.csv: every run of DIR, its first, final and best evaluation, score and wall time; kept in
-  docs/figures/quantile_gap/ (LADDER_RUNS), its runs join their rungs as runs made before;
+- runs.csv: every run of DIR and of the runs.csv files of LADDER_RUNS (the ladder's earlier --out
+  folders), its first, final and best evaluation, score and wall time; the runs of LADDER_RUNS join
+  their rungs as runs made before;
 - ladder.md / ladder.csv: per rung its scores (mean of the last 5 evaluations, the sweep's score),
   rliable's IQM with its stratified bootstrap 95% CI, P(rung > sac_qr), P(rung > sac_iqn),
   P(rung > sac_fqf) and P(rung > sac) with theirs;
@@ -53,6 +54,9 @@ RUNGS = {
     "fqf_width": "sac_fqf --target-atom-weights width: FQF's target atoms weighted by their steps",
     "iqn_fixed_outside": "sac_iqn --target-policy-fractions fixed: sampled in the loss, fixed in the target and the actor",
     "fqf_frozen": "sac_fqf --fpn-learning-rate 1e-12: FQF's fractions held where the FPN starts",
+    "fqf_shared": "sac_fqf --target-fractions shared: the target read at the prediction's own fractions (FQF's Algorithm 1)",
+    "iqn_k32": "sac_iqn --n-policy-quantiles 32: IQN's K = 32 fractions for the actor's Q",
+    "iqn_k32_n32": "sac_iqn --n-policy-quantiles 32 --n-target-quantiles 32: K = N' = 32",
 }
 # The rungs every rung is compared with (P(rung > it)): the decision rules name sac_qr and sac_iqn,
 # and the FQF rungs' rule sac_fqf
@@ -69,8 +73,12 @@ SAC_REUSED = ("docs/figures/baselines/hopper/peers.csv", "sac")  # sac.py at 3e-
 # for a bootstrap interval to mean much, and the exact test over every split of the pooled scores needs no model
 DECIDED = [("fqf_frozen", "iqn_fixed", "below"), ("fqf_frozen", "fqf", "above"),
            ("iqn_fixed_outside", "iqn", "above"), ("iqn_fixed_outside", "iqn_fixed", "below"),
-           ("fqf_width", "fqf", "above"), ("fqf_width", "iqn_fixed", "below")]
-LADDER_RUNS = "docs/figures/quantile_gap/runs.csv"  # every ladder run made before, as runs.csv below writes them
+           ("fqf_width", "fqf", "above"), ("fqf_width", "iqn_fixed", "below"),
+           # issue 37: the published methods' own choices
+           ("fqf_shared", "fqf", "above"), ("fqf_shared", "fqf_width", "below"),
+           ("iqn_k32", "iqn", "above"), ("iqn_k32", "iqn_fixed_outside", "below"), ("iqn_k32_n32", "iqn_k32", "above")]
+# every ladder run made before, as runs.csv below writes them: issue 30's rungs, then issue 37's (its own --out)
+LADDER_RUNS = ["docs/figures/quantile_gap/runs.csv", "docs/figures/quantile_gap_published/runs.csv"]
 # Runs whose calibration.csv read the critic at the 100-point grid, where under --fraction-sampling fixed
 # it never trained (made before b39ca7b, which reads such a critic at its N fractions): left out of the
 # calibration column and line, their training and eval.csv unaffected
@@ -91,10 +99,11 @@ def reused_scores(root: Path) -> dict:
             for row in csv.DictReader(f):
                 if row[column] == agent and row["env"] == "HopperBulletEnv-v0" and row["n_quantiles"] == "7":
                     found[rung][int(row["seed"])] = float(row["score"])
-    if (root / LADDER_RUNS).exists():
-        with open(root / LADDER_RUNS) as f:
-            for row in csv.DictReader(f):
-                found[row["rung"]][int(row["seed"])] = float(row["score"])
+    for path in LADDER_RUNS:
+        if (root / path).exists():
+            with open(root / path) as f:
+                for row in csv.DictReader(f):
+                    found[row["rung"]][int(row["seed"])] = float(row["score"])
     path, agent = SAC_REUSED
     with open(root / path) as f:
         for row in csv.DictReader(f):
@@ -102,6 +111,23 @@ def reused_scores(root: Path) -> dict:
                 for seed, score in enumerate(row["scores (mean of last 5)"].split(), start=1):
                     found["sac"][seed] = float(score)
     return found
+
+
+RUNAWAY_WINDOW, RUNAWAY_Q, RUNAWAY_BIAS = (40_000, 50_000), 120.0, 50.0  # the page's definition of a runaway critic
+
+
+def runs_away(run: dict) -> str:
+    """'yes' / 'no' by the page's definition, from a run's scalars; '' when neither is logged there."""
+    lo, hi = RUNAWAY_WINDOW
+    means = {}
+    for tag in ("values/q_mean", "calibration"):
+        steps, values = run.get(tag, (np.array([]), np.array([])))
+        inside = (steps > lo) & (steps <= hi)
+        if inside.any():
+            means[tag] = values[inside].mean()
+    if not means:
+        return ""
+    return "yes" if means.get("values/q_mean", 0) > RUNAWAY_Q or means.get("calibration", 0) > RUNAWAY_BIAS else "no"
 
 
 def pairs_won(x, y) -> float:
@@ -200,11 +226,13 @@ def main(argv=None) -> int:
 
     # every run made here, and those of LADDER_RUNS not made again, for the ladder's later sessions to join
     columns = ["rung", "algo", "seed", "first_return", "final_return", "score", "best_return", "best_step", "wall_time_s"]
-    earlier = []
-    if (ROOT / LADDER_RUNS).exists():
-        with open(ROOT / LADDER_RUNS) as f:
-            earlier = [row for row in csv.DictReader(f)
-                       if int(row["seed"]) not in {r.seed for r in runs.get(row["rung"], [])}]
+    earlier = {}  # (rung, seed) -> row, of every LADDER_RUNS file
+    for path in LADDER_RUNS:
+        if (ROOT / path).exists():
+            with open(ROOT / path) as f:
+                earlier.update({(row["rung"], row["seed"]): row for row in csv.DictReader(f)
+                                if int(row["seed"]) not in {r.seed for r in runs.get(row["rung"], [])}})
+    earlier = list(earlier.values())
     with open(out / "runs.csv", "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(columns)
@@ -303,7 +331,8 @@ def main(argv=None) -> int:
                 means = [values[(steps > lo) & (steps <= hi)].mean() if ((steps > lo) & (steps <= hi)).any() else np.nan
                          for lo, hi in WINDOWS]
                 cells.append(" ".join(f"{m:.3g}" for m in means) if len(steps) else "")
-            run_rows.append([f"{rung} seed {r.seed}"] + cells)
+            run_rows.append([f"{rung} seed {r.seed}"] + cells + [runs_away(run)])
+    run_header.append(f"runs away (over {RUNAWAY_WINDOW[0] + 1}-{RUNAWAY_WINDOW[1]}: mean quantile > {RUNAWAY_Q:g} or calibration bias > {RUNAWAY_BIAS:g})")
     run_lines = ["| " + " | ".join(run_header) + " |", "|" + "---|" * len(run_header)] + \
         ["| " + " | ".join(r) + " |" for r in run_rows]
     (out / "mechanisms.md").write_text(
