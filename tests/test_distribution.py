@@ -229,3 +229,34 @@ def test_bad_input_stops_with_one_line(trained, evaluate_here, assert_error_exit
     assert "--video" in assert_error_exit(evaluate_here(run_dir, "--distribution"), 2)
     # the plain evaluation of the old model.pt still works: only the pictures need the new fields
     assert evaluate_here(old, "--episodes", 1).returncode == 0
+
+
+def test_quantile_functions_side_by_side(trained, tmp_path, capsys):
+    """bench/experiments/quantile_functions.py: each run's critic at the same states, the Q printed being
+    the critic's own at (s, its own deterministic action); runs of two tasks are refused in one line."""
+    from tests.conftest import load_bench
+
+    side = load_bench("experiments.quantile_functions")
+    runs = [trained("sac_qr"), trained("sac_iqn"), trained("td3_fqf")]
+    out = tmp_path / "side.png"
+    assert side.main([*map(str, runs), "--out", str(out), "--states", "3"]) == 0
+    printed = [line for line in capsys.readouterr().out.splitlines() if " at step " in line]
+    assert len(printed) == 3 * 3
+    assert iio.imread(out).shape[1] > 900
+    # the first state is the episode's start: sac_qr's Q there is its critic's, read as the hook reads it
+    d, m = distribution_module(), load_algo("sac_qr")
+    model = torch.load(runs[0] / "model.pt", map_location="cpu", weights_only=True)
+    distribution, _ = d.distribution_hooks(m, "sac_qr", model, torch.device("cpu"), policy=False)
+    evaluate = load_bench("paths").load_algo("evaluate")
+    env = evaluate.make_env(TASK, None)
+    env.reset(seed=TINY["seed"] + evaluate.EVAL_SEED_OFFSET)  # as the episode's: the first run's seed
+    obs = torch.as_tensor(env.reset()[0], dtype=torch.float32)
+    env.close()
+    actor = m.Actor(model["obs_dim"], model["act_dim"], model["hidden_dim"])
+    actor.load_state_dict(model["actor"])
+    with torch.no_grad():
+        _, _, q = distribution(obs, actor.act(obs))
+    assert printed[0].startswith(f"sac_qr (seed {TINY['seed']}) at step 0: Q {q:.2f},")
+    other = trained("sac_qr", "Pendulum-v1")
+    assert side.main([str(runs[0]), str(other), "--out", str(out)]) == 2
+    assert "different tasks" in capsys.readouterr().err

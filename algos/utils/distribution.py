@@ -38,20 +38,19 @@ class MissingModelField(Exception):
     """model.pt lacks what the pictures need (a model.pt made before they were saved)."""
 
 
-def needed_fields(algo: str, model: dict) -> list:
-    """The model.pt fields the hooks need for this script: the critic, SAC's log alpha, TD3's target actor
-    and smoothing noise, FQF's fraction proposals."""
-    fields = ["critic", "n_critics", "gamma"]
-    fields += ["log_alpha"] if algo.startswith("sac") else ["actor_target", "policy_noise", "noise_clip"]
-    if "fqf" in algo:
-        fields.append("fpn")
+def needed_fields(algo: str, model: dict, policy: bool = True) -> list:
+    """The model.pt fields the hooks need for this script: the critic, FQF's fraction proposals, and for
+    the target policy and the return it gets gamma, SAC's log alpha, TD3's target actor and noise."""
+    fields = ["critic", "n_critics"] + (["fpn"] if "fqf" in algo else [])
+    if policy:
+        fields += ["gamma"] + (["log_alpha"] if algo.startswith("sac") else ["actor_target", "policy_noise", "noise_clip"])
     return [f for f in fields if f not in model]
 
 
-def distribution_hooks(script, algo: str, model: dict, device):
-    """(critic_distribution(obs, action), target_policy(obs)) of a model.pt, its networks rebuilt by the
-    script's own classes, on `device`. Raises MissingModelField for an older model.pt."""
-    missing = needed_fields(algo, model)
+def distribution_hooks(script, algo: str, model: dict, device, policy: bool = True):
+    """(critic_distribution(obs, action), target_policy(obs), or None without `policy`) of a model.pt, its
+    networks rebuilt by the script's own classes, on `device`. Raises MissingModelField for an older model.pt."""
+    missing = needed_fields(algo, model, policy)
     if missing:
         raise MissingModelField(", ".join(missing))
     dims = (model["obs_dim"], model["act_dim"], model["hidden_dim"])
@@ -76,6 +75,8 @@ def distribution_hooks(script, algo: str, model: dict, device):
         distribution = partial(script.critic_distribution, critic)
     critic.load_state_dict(model["critic"])
     critic.to(device).eval()
+    if not policy:
+        return distribution, None
     if algo.startswith("sac"):
         actor = script.Actor(*dims)
         actor.load_state_dict(model["actor"])

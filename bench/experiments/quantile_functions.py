@@ -47,9 +47,9 @@ def load_run(evaluate, run: str, device):
     actor = script.Actor(model["obs_dim"], model["act_dim"], model["hidden_dim"])
     actor.load_state_dict(model["actor"])
     try:
-        critic_distribution, _ = dist.distribution_hooks(script, algo, model, device)
+        critic_distribution, _ = dist.distribution_hooks(script, algo, model, device, policy=False)
     except dist.MissingModelField as e:
-        raise UserError(f"the model.pt of {run!r} lacks {e}: made before model.pt carried what the pictures need") from None
+        raise UserError(f"the model.pt of {run!r} lacks {e}, which the critic needs") from None
     env_id = (config or {}).get("env") or model["env"]
     seed = int((config or {}).get("seed", evaluate.DEFAULT_RUN_SEED))
     name = f"{algo} (seed {seed})"
