@@ -5,7 +5,8 @@
     plots/        the paper's figures and tables of a sweep        (./benchmark.sh --plot)
     peers/        Stable-Baselines3's TD3 and SAC beside the baselines
     speed/        steps/s of the scripts, and the GPU check        (./benchmark.sh --speed)
-    experiments/  one experiment each: risk choice, fraction variance, same outputs, quantile gap, critic spread
+    experiments/  one experiment each: risk choice, fraction variance, same outputs, quantile gap, critic spread,
+                  the horizon, quantile functions side by side
     paths.py      where the project's parts are, and a script of algos/ as a module (shared by all)
 
 Each script runs as a file (`python bench/plots/plot.py DIR`); they import each other as `bench.*`.

@@ -1,0 +1,173 @@
+"""The paper's horizon (issue 38): does the SAC gap on Hopper at 50k steps survive, close or grow?
+
+    python bench/experiments/horizon.py DIR [DIR ...] --out docs/figures/horizon [--milestones 50000 100000 150000 200000]
+
+Each DIR is a sweep folder of benchmark.sh (runs/horizon: sac_qr, sac_iqn, sac_fqf and sac.py at their
+defaults; a variant such as `sac_fqf --target-atom-weights width` in a folder of its own, named after
+its folder: runs/horizon_width -> sac_fqf [horizon_width]). The runs grow in steps (`--resume` of a
+finished run with a larger --total-timesteps: 50k, 100k, 150k, 200k), so a milestone is read off
+each run's eval.csv as it stands: the score at milestone M is the mean of the last 5 evaluations at
+or before M (the sweeps' score at M steps), for every run that has reached M. Writes into --out:
+
+- milestones.md / .csv: per milestone and agent, every run's score (seed: score), the IQM with its
+  stratified bootstrap 95% CI, and P(X > Y) with its CI for every pair of agents;
+- mechanisms.md: per run and 10k window, the mean predicted quantile, the calibration bias (the
+  critic's Q minus the mean of its rollouts' returns), alpha, and FQF's fractions' total variation
+  from equal; and per milestone the runs whose critic has run away in the 10k steps before it (the
+  quantile-gap page's definition: mean predicted quantile above 120 or calibration bias above +50);
+- curves.png: the evaluation return over the steps per agent, the mean over its seeds with the band
+  from the lowest to the highest seed.
+"""
+
+import argparse
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+if str(ROOT) not in sys.path:  # run as a file: the project root on the path, for `import bench.*`
+    sys.path.insert(0, str(ROOT))
+from bench.experiments.quantile_gap import RUNAWAY_BIAS, RUNAWAY_Q, scalars  # noqa: E402
+from bench.plots.runs import load_runs  # noqa: E402
+from bench.plots.stats import improvement_estimates, iqm_estimates  # noqa: E402
+
+LAST_EVALS = 5  # the sweeps' score: the mean of the last 5 evaluations
+WINDOW = 10_000  # the mechanisms' window
+MILESTONES = [50_000, 100_000, 150_000, 200_000]
+MECHANISMS = [("values/q_mean", "mean predicted quantile"), ("calibration", "calibration bias"),
+              ("losses/alpha", "alpha"), ("values/fraction_tv_from_uniform", "FQF fractions' TV from equal")]
+
+
+def agent_name(algo: str, folder: Path, first: Path) -> str:
+    """The algorithm, and the folder beside it for any folder but the first: sac_fqf [horizon_width]."""
+    return algo if folder == first else f"{algo} [{folder.name}]"
+
+
+def score_at(steps: np.ndarray, returns: np.ndarray, milestone: int):
+    """The mean of the last LAST_EVALS evaluations at or before the milestone, or None before it is reached."""
+    if not len(steps) or steps.max() < milestone:
+        return None
+    upto = returns[steps <= milestone]
+    return float(upto[-LAST_EVALS:].mean())
+
+
+def window_means(tag_values, end: int, width: int = WINDOW):
+    """The mean of a scalar over (end - width, end], or nan where it has no value there."""
+    steps, values = tag_values
+    inside = (steps > end - width) & (steps <= end)
+    return float(values[inside].mean()) if inside.any() else float("nan")
+
+
+def runs_away_before(run_scalars: dict, milestone: int) -> bool:
+    """The quantile-gap page's runaway, over the 10k steps before the milestone."""
+    q = window_means(run_scalars.get("values/q_mean", (np.array([]), np.array([]))), milestone)
+    bias = window_means(run_scalars.get("calibration", (np.array([]), np.array([]))), milestone)
+    return bool((not np.isnan(q) and q > RUNAWAY_Q) or (not np.isnan(bias) and bias > RUNAWAY_BIAS))
+
+
+def fmt(estimate) -> str:
+    return f"{estimate[0]:.2f} [{estimate[1]:.2f}, {estimate[2]:.2f}]"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("dirs", nargs="+", type=Path)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--milestones", type=int, nargs="+", default=MILESTONES)
+    p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples (default: 2000, as --plot)")
+    args = p.parse_args(argv)
+    for folder in args.dirs:
+        if not folder.is_dir():
+            print(f"error: no sweep folder {str(folder)!r}", file=sys.stderr)
+            return 2
+    args.out.mkdir(parents=True, exist_ok=True)
+
+    agents = defaultdict(list)  # name -> [RunResult], by seed
+    for folder in args.dirs:
+        for run in load_runs(folder):
+            if len(run.steps):
+                agents[agent_name(run.algo, folder, args.dirs[0])].append(run)
+    names = sorted(agents)
+    for name in names:
+        agents[name].sort(key=lambda r: r.seed)
+
+    lines, csv_rows = [], [["milestone", "agent", "seed", "score"]]
+    for milestone in args.milestones:
+        scores = {}
+        for name in names:
+            found = {r.seed: score_at(r.steps, r.returns, milestone) for r in agents[name]}
+            found = {seed: s for seed, s in found.items() if s is not None}
+            if found:
+                scores[name] = found
+                csv_rows += [[milestone, name, seed, f"{s:.4f}"] for seed, s in found.items()]
+        if not scores:
+            continue
+        arrays = {name: np.array(list(s.values())).reshape(-1, 1) for name, s in scores.items()}
+        iqm = iqm_estimates(arrays, args.reps)
+        pairs = {f"{x} > {y}": (arrays[x], arrays[y]) for x in arrays for y in arrays if x != y}
+        poi = improvement_estimates(pairs, args.reps) if pairs else {}
+        lines += [f"### {milestone // 1000}k steps", "",
+                  "| agent | runs | scores (seed: score) | IQM [95% CI] |", "|---|---|---|---|"]
+        lines += [f"| {name} | {len(s)} | {' '.join(f'{seed}: {v:.1f}' for seed, v in s.items())} | {fmt(iqm[name])} |"
+                  for name, s in scores.items()]
+        if poi:
+            lines += ["", "| P(X > Y) [95% CI] | " + " | ".join(scores) + " |", "|---|" + "---|" * len(scores)]
+            lines += [f"| {x} | " + " | ".join("" if x == y else fmt(poi[f"{x} > {y}"]) for y in scores) + " |"
+                      for x in scores]
+        lines.append("")
+    (args.out / "milestones.md").write_text("\n".join(lines) + "\n")
+    with open(args.out / "milestones.csv", "w") as f:
+        f.write("\n".join(",".join(map(str, row)) for row in csv_rows) + "\n")
+    print("\n".join(lines))
+
+    logged = {name: [scalars(r.path) for r in agents[name]] for name in names}
+    last = max((int(r.steps.max()) for name in names for r in agents[name]), default=0)
+    windows = list(range(WINDOW, last + 1, WINDOW))
+    mech = [f"Per run, the mean over each {WINDOW // 1000}k window ending at the step named:", "",
+            "| run | quantity | " + " | ".join(f"{w // 1000}k" for w in windows) + " |",
+            "|---|---|" + "---|" * len(windows)]
+    for name in names:
+        for run, values in zip(agents[name], logged[name]):
+            for tag, label in MECHANISMS:
+                if tag in values:
+                    cells = [window_means(values[tag], w) for w in windows]
+                    mech.append(f"| {name} seed {run.seed} | {label} | " + " | ".join(f"{c:.3g}" for c in cells) + " |")
+    mech += ["", "Runs whose critic ran away in the 10k steps before each milestone (mean predicted quantile "
+             f"above {RUNAWAY_Q:g} or calibration bias above +{RUNAWAY_BIAS:g}):", "",
+             "| agent | " + " | ".join(f"{m // 1000}k" for m in args.milestones) + " |", "|---|" + "---|" * len(args.milestones)]
+    for name in names:
+        cells = []
+        for milestone in args.milestones:
+            reached = [(r, v) for r, v in zip(agents[name], logged[name]) if r.steps.max() >= milestone]
+            away = [r.seed for r, v in reached if runs_away_before(v, milestone)]
+            cells.append(f"{len(away)} of {len(reached)}" + (f" (seeds {', '.join(map(str, away))})" if away else "")
+                         if reached else "")
+        mech.append(f"| {name} | " + " | ".join(cells) + " |")
+    (args.out / "mechanisms.md").write_text("\n".join(mech) + "\n")
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for k, name in enumerate(names):
+        runs = agents[name]
+        common = sorted(set.intersection(*(set(r.steps.tolist()) for r in runs)))
+        table = np.stack([r.returns[np.searchsorted(r.steps, common)] for r in runs])
+        ax.plot(common, table.mean(0), color=f"C{k}", lw=1.8, label=f"{name} ({len(runs)} seeds)")
+        ax.fill_between(common, table.min(0), table.max(0), color=f"C{k}", alpha=0.15, lw=0)
+    for milestone in args.milestones:
+        ax.axvline(milestone, color="grey", lw=0.5, ls=":")
+    ax.set(xlabel="environment step", ylabel="evaluation return (5 episodes)",
+           title="HopperBulletEnv-v0, N = 7: mean over seeds, band from the lowest to the highest")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(args.out / "curves.png", dpi=120)
+    plt.close(fig)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
