@@ -88,7 +88,8 @@ def test_resumed_run_is_the_run_that_never_stopped(algo, tiny_args, runs, tmp_pa
     for net in ("actor", "critic"):
         for key, value in models[0][net].items():
             assert torch.equal(models[1][net][key], value), (net, key)
-    assert not ckpt_path.exists() and (tmp_path / "stopped" / "summary.json").exists()
+    assert (tmp_path / "stopped" / "summary.json").exists()
+    assert torch.load(ckpt_path, weights_only=True)["step"] == STEPS  # the last step's, kept: it can be continued
     # TensorBoard: what the stopped run wrote after its checkpoint is hidden, no step is doubled
     scalars, whole_scalars = read_scalars(tmp_path / "stopped"), read_scalars(whole)
     for tag in ("eval/mean_return", "losses/critic_loss"):

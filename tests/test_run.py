@@ -179,8 +179,8 @@ def test_run_folder_config_and_default_name(tmp_path, read_eval_csv):
 
     name = run_dir.rsplit("/", 1)[1]
     eval_csv = open(f"{run_dir}/eval.csv").read()
-    again = train_in_process(algo, dict(args, run_name=name, resume=True, total_timesteps=10_000))
-    assert again == result  # the summary of the finished run: nothing more is trained
+    again = train_in_process(algo, dict(args, run_name=name, resume=True))
+    assert again == result  # the summary of the finished run: nothing more is trained (a larger total continues it)
     assert open(f"{run_dir}/eval.csv").read() == eval_csv
 
 
