@@ -226,15 +226,15 @@ class Panel:
         self.ax.set_ylim(low - margin, high + margin)
         self.ax.set_xlim(0, 1)
         self.ax.set_xlabel("fraction tau", fontsize=7)
-        self.ax.set_ylabel("return", fontsize=7)
+        self.ax.set_ylabel("quantile of the return", fontsize=7)
         self.ax.tick_params(labelsize=6)
-        (self.stairs,) = self.ax.step([0, 1], [0, 0], where="pre", color="C0", lw=1.5, label="critic's F^-1(tau)")
-        self.q_line = self.ax.axhline(0, color="C0", ls=":", lw=1, label="Q")
-        self.return_line = self.ax.axhline(0, color="C3", ls="--", lw=1.2, label="return that followed")
-        self.ax.legend(fontsize=6, loc="upper left")
+        # no legend (it would hide the lines): the title names them
+        (self.stairs,) = self.ax.step([0, 1], [0, 0], where="pre", color="C0", lw=1.5)
+        self.q_line = self.ax.axhline(0, color="C0", ls=":", lw=1)
+        self.return_line = self.ax.axhline(0, color="C3", ls="--", lw=1.2)
         self.title = self.ax.text(0.5, 1.01, "", transform=self.ax.transAxes, ha="center", va="bottom", fontsize=7)
         self.fig.text(0.5, 0.005, f"{algo}: acted by the policy its target describes", ha="center", fontsize=5)
-        self.fig.tight_layout(pad=0.4, rect=(0, 0.03, 1, 0.95))
+        self.fig.tight_layout(pad=0.4, rect=(0, 0.03, 1, 0.9))
         # blitting: the axes, ticks and legend drawn once; each frame draws only what moves
         self.moving = (self.stairs, self.q_line, self.return_line, self.title)
         for artist in self.moving:
@@ -248,7 +248,7 @@ class Panel:
         self.stairs.set_data(*_staircase_xy(e.atoms[t], e.weights[t]))
         self.q_line.set_ydata([e.q[t]] * 2)
         self.return_line.set_ydata([e.returns[t]] * 2)
-        self.title.set_text(f"step {t}: Q {e.q[t]:.1f}, return {e.returns[t]:.1f}")
+        self.title.set_text(f"step {t}: critic's F^-1(tau), Q {e.q[t]:.1f} (dotted),\nreturn that followed {e.returns[t]:.1f} (dashed)")
         canvas = self.fig.canvas
         canvas.restore_region(self.background)
         for artist in self.moving:
