@@ -7,7 +7,7 @@
 `make` runs every script of a tree (its algos/) eagerly on the CPU (--no-compile, one thread, seed
 3) on Pendulum-v1 for 600 steps in each setting of SETTINGS: plain, --risk cvar, all four noise
 flags, and the scripts' own variants (IQN --fraction-sampling per-row, FQF --target-atom-weights
-width); calibration is on (2 rollouts at each of 3 evaluations). It also keeps, per script, the
+width and --target-fractions shared: `--settings` leaves out what an older tree lacks); calibration is on (2 rollouts at each of 3 evaluations). It also keeps, per script, the
 checkpoint the plain run wrote at step 300 (`__resume` folders) and resumes it (`__resumed`: a
 resumed run starts a new episode, so it is not the run that never stopped). `compare` also resumes
 the first folder's checkpoints with the second tree's code (`--tree-b`, default this one) and asks
@@ -37,6 +37,7 @@ SETTINGS = {
     "noise": (NOISE, ALGOS),
     "perrow": (dict(fraction_sampling="per-row"), ["td3_iqn", "sac_iqn"]),
     "width": (dict(target_atom_weights="width"), ["td3_fqf", "sac_fqf"]),
+    "shared": (dict(target_fractions="shared"), ["td3_fqf", "sac_fqf"]),  # since 8b306c8 (issue 37)
 }
 # runs the script as `python algos/X.py`, with checkpoint.pt kept at the end (a finished run deletes it)
 KEEP_CHECKPOINT = ("import os, runpy, sys; remove = os.remove; "
@@ -60,14 +61,24 @@ def run(tree: Path, algo: str, argv: list, keep_checkpoint=False):
         raise SystemExit(f"error: {algo} {' '.join(argv)} failed:\n{proc.stderr[-2000:]}")
 
 
-def make(out: Path, tree: Path, algos: list, jobs: int):
+def keeps_last_checkpoint(tree: Path) -> bool:
+    """Whether the tree's runs keep their last checkpoint when they finish (issue 38's --keep-checkpoint)."""
+    return "keep_checkpoint" in (tree / "algos" / "utils" / "run.py").read_text()
+
+
+def make(out: Path, tree: Path, algos: list, jobs: int, settings=None):
     out.mkdir(parents=True, exist_ok=True)
     tasks = []
     for setting, (extra, names) in SETTINGS.items():
+        if settings and setting not in settings:
+            continue
         for algo in (a for a in names if a in algos):
             name = f"{algo}__{setting}"
             shutil.rmtree(out / name, ignore_errors=True)  # a rerun's TensorBoard events must not add to old ones
-            tasks.append((algo, flags(dict(BASE, **extra, output_dir=out.resolve(), run_name=name)), setting == "plain"))
+            argv = flags(dict(BASE, **extra, output_dir=out.resolve(), run_name=name))
+            if setting == "plain" and keeps_last_checkpoint(tree):  # the step-300 checkpoint is the one kept
+                argv.append("--no-keep-checkpoint")
+            tasks.append((algo, argv, setting == "plain"))
     with ThreadPoolExecutor(jobs) as pool:
         list(pool.map(lambda t: run(tree, *t), tasks))
     for algo in algos:  # the plain run's checkpoint at step 300, for `compare`'s resume
@@ -141,13 +152,14 @@ def main():
     m.add_argument("--tree", type=Path, default=ROOT, help="the source tree whose algos/ runs (default: this one)")
     m.add_argument("--algos", nargs="+", default=ALGOS)
     m.add_argument("--jobs", type=int, default=2)
+    m.add_argument("--settings", nargs="+", choices=list(SETTINGS), help="only these settings (default: all)")
     c = sub.add_parser("compare")
     c.add_argument("a", type=Path)
     c.add_argument("b", type=Path)
     c.add_argument("--tree-b", type=Path, default=ROOT, help="the tree that resumes a's checkpoints (default: this one)")
     args = parser.parse_args()
     if args.command == "make":
-        make(args.out, args.tree.resolve(), args.algos, args.jobs)
+        make(args.out, args.tree.resolve(), args.algos, args.jobs, args.settings)
     else:
         sys.exit(compare(args.a, args.b, args.tree_b.resolve()))
 
