@@ -168,7 +168,9 @@ def test_user_errors(tmp_path, assert_error_exit):
     proc = benchmark(*sweep)
     assert proc.returncode == 0 and "1 finished already, 0 to run" in proc.stdout, proc.stdout + proc.stderr
     # ... and a sweep with other settings into the same folder is refused
-    assert "other settings" in assert_error_exit(benchmark(*sweep, "--total-timesteps", "5"), code=2)
+    assert "other settings" in assert_error_exit(benchmark(*sweep, "--eval-freq", "5"), code=2)
+    # a smaller total than the folder's runs is refused too (a larger one continues them)
+    assert "is fewer" in assert_error_exit(benchmark(*sweep, "--total-timesteps", "5"), code=2)
 
 
 # ---------------------------------------------------------------------------------------------

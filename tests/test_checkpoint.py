@@ -116,10 +116,16 @@ def test_replay_buffer_packs_rows_and_round_trips():
     state = rb.state_dict()
     assert {key: state[key].shape for key in rb.FIELDS} == {
         "obs": (4, 3), "actions": (4, 2), "rewards": (4,), "next_obs": (4, 3), "terminated": (4,)}
+    same = ReplayBuffer(4, obs_dim=3, act_dim=2, device=CPU)
+    same.load_state_dict(state)
+    assert (same.size, same.ptr) == (4, 2) and torch.equal(same.data, rb.data)
+    # into a larger buffer (a finished run continued): the rows oldest first, the next add after them
     other = ReplayBuffer(8, obs_dim=3, act_dim=2, device=CPU)
     other.load_state_dict(state)
-    assert (other.size, other.ptr) == (4, 2)
-    assert torch.equal(other.data[:4], rb.data)
+    assert (other.size, other.ptr) == (4, 4)
+    assert [other.fields(other.data[:4])[0][i, 0].item() for i in range(4)] == [2, 3, 4, 5]
+    with pytest.raises(ValueError, match="does not fit"):
+        ReplayBuffer(2, obs_dim=3, act_dim=2, device=CPU).load_state_dict(state)
     # a copy: later adds leave it as it was
     saved = [x.clone() for x in (state[key] for key in rb.FIELDS)]
     rb.add(np.zeros(3, np.float32), np.zeros(2, np.float32), 9.0, np.zeros(3, np.float32), False)

@@ -53,7 +53,8 @@ def test_a_gpu_checkpoint_resumes_on_the_cpu_from_the_command_line(tmp_path, run
     rows = read_rows(tmp_path / "run" / "eval.csv")
     assert [int(row[0]) for row in rows] == [50, 100, 150, 200]
     assert rows[:2] == before  # wall times included: kept from before the stop, not run again
-    assert not ckpt_path.exists() and (tmp_path / "run" / "summary.json").exists()
+    assert (tmp_path / "run" / "summary.json").exists()
+    assert torch.load(ckpt_path, weights_only=True)["step"] == 200  # the last step's, kept: it can be continued
 
 
 # ---------------------------------------------------------------------------------------------
