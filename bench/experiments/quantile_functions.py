@@ -91,8 +91,9 @@ def draw(out: Path, runs, steps, readings, env_id: str, episode_length: int):
             atoms, weights, q = readings[k][col]
             xs, ys = _staircase_xy(atoms, weights)
             ax.step(xs, ys, where="pre", color=f"C{k}", lw=1.5, label=f"{name}: Q {q:.1f}")
-            if "fqf" in algo:  # the learned fractions: the ends of its steps
-                ax.plot(xs[1:-1], (ys[1:-1] + ys[2:]) / 2, "|", color=f"C{k}", ms=12, mew=1.5)
+            if "fqf" in algo:  # the learned fractions (the ends of its steps), as ticks along the bottom
+                ax.plot(xs[1:-1], np.zeros(len(xs) - 2), "|", color=f"C{k}", ms=14, mew=2,
+                        transform=ax.get_xaxis_transform(), clip_on=False)
         ax.set_title(f"state at step {step} of {episode_length}", fontsize=9)
         ax.set_xlabel("fraction tau")
         ax.set_xlim(0, 1)
@@ -100,7 +101,7 @@ def draw(out: Path, runs, steps, readings, env_id: str, episode_length: int):
             ax.set_ylabel("return quantile F^-1(tau)")
         ax.legend(fontsize=6, loc="upper left")
     fig.suptitle(f"{env_id}: each critic's Z(s, a) at the same states, a its own deterministic action "
-                 f"(ticks: FQF's learned fractions)", fontsize=9)
+                 f"(ticks on the axis: FQF's learned fractions)", fontsize=9)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
