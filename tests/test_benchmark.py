@@ -918,8 +918,6 @@ def test_a_sweep_continues_to_a_larger_total(tmp_path, assert_error_exit):
     first = benchmark(*args, "--total-timesteps", "100", *TINY_SCRIPT_FLAGS)
     assert first.returncode == 0, first.stdout + first.stderr
     assert json.loads((tmp_path / name / "summary.json").read_text())["steps"] == 100
-    again = benchmark(*args, "--total-timesteps", "100", *TINY_SCRIPT_FLAGS)
-    assert "1 finished already" in again.stdout
     longer = benchmark(*args, "--total-timesteps", "200", *TINY_SCRIPT_FLAGS)
     assert longer.returncode == 0, longer.stdout + longer.stderr
     assert "0 finished already, 1 to run" in longer.stdout

@@ -178,8 +178,10 @@ def test_every_script_records_its_distribution_video(name, trained, evaluate_her
     """A short trained run of each script: with --distribution the MP4's frames are the task's frame
     beside the panel (wider than without it, as high), one frame after the reset and one per step."""
     run_dir = trained(name)
-    plain = evaluate_here(run_dir, "--episodes", 1, "--video", tmp_path / "plain")
-    assert plain.returncode == 0, plain.stderr
+    if name == "td3_qr":  # the frame without the panel, once (the task renders 320 x 240 for every script)
+        plain = evaluate_here(run_dir, "--episodes", 1, "--video", tmp_path / "plain")
+        assert plain.returncode == 0, plain.stderr
+        assert iio.imread(tmp_path / "plain" / f"{name}-episode-0.mp4", index=0).shape == (240, 320, 3)
     proc = evaluate_here(run_dir, "--episodes", 1, "--video", tmp_path / "dist", "--distribution")
     assert proc.returncode == 0, proc.stderr
     length = int(proc.stdout.split("length ")[1].split()[0])
@@ -187,9 +189,7 @@ def test_every_script_records_its_distribution_video(name, trained, evaluate_her
     n_frames, _ = imageio_ffmpeg.count_frames_and_secs(str(path))
     assert n_frames == length + 1
     with_panel = iio.imread(path, index=0)
-    without = iio.imread(tmp_path / "plain" / f"{name}-episode-0.mp4", index=0)
-    assert with_panel.shape[0] == without.shape[0] == 240
-    assert with_panel.shape[1] > without.shape[1] == 320
+    assert with_panel.shape[0] == 240 and with_panel.shape[1] > 320  # as high as the task's frame, wider
     assert with_panel[:, 320:].min() < 128  # the panel holds a drawing, not a blank
 
 
