@@ -1,4 +1,5 @@
-"""What is not the method, written once and imported by the six scripts (the scripts hold the method).
+"""What is not the method, written once and imported by the six scripts (the scripts hold the method;
+distribution is imported by evaluate.py and bench/ only).
 
     run          RunArgs (the flags every script shares), Run (run folder, config, TensorBoard,
                  eval.csv, checkpoint/resume, evaluation, model.pt, summary), main() and its exit codes
@@ -8,6 +9,8 @@
     compile      compile_update (torch.compile; on CUDA each update one captured CUDA graph), fallbacks
     ensemble     EnsembleLinear (the twin critics as one batched module), frozen_view
     calibration  the critic's return distribution against rollouts (--calibration-episodes)
+    distribution the critic's return distribution as pictures (evaluate.py --distribution,
+                 --distribution-plot; bench/experiments/quantile_functions.py), on calibration's hooks
     risk         the distortions of fractions (--risk) and their inverses
     tracking     Weights & Biases (--track)
     naming       the setting label of a run's folder (no torch: bench/plots/runs.py reads it)

@@ -199,7 +199,7 @@ def act_episode(env, distribution, policy, gamma: float, device, render=False) -
                    returns, frames, float(sum(rewards)), bool(truncated))
 
 
-def _staircase_xy(atoms, weights):
+def staircase_xy(atoms, weights):
     """The staircase F^-1 of one distribution as step-plot coordinates (fractions, values)."""
     order = np.argsort(atoms, kind="stable")
     ends = np.cumsum(np.asarray(weights, np.float64)[order])
@@ -245,7 +245,7 @@ class Panel:
     def draw(self, t: int) -> np.ndarray:
         """The panel at step t as an (height, width, 3) uint8 array."""
         e = self.episode
-        self.stairs.set_data(*_staircase_xy(e.atoms[t], e.weights[t]))
+        self.stairs.set_data(*staircase_xy(e.atoms[t], e.weights[t]))
         self.q_line.set_ydata([e.q[t]] * 2)
         self.return_line.set_ydata([e.returns[t]] * 2)
         self.title.set_text(f"step {t}: critic's F^-1(tau), Q {e.q[t]:.1f} (dotted),\nreturn that followed {e.returns[t]:.1f} (dashed)")

@@ -82,14 +82,14 @@ def draw(out: Path, runs, steps, readings, env_id: str, episode_length: int):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from utils.distribution import _staircase_xy
+    from utils.distribution import staircase_xy
 
     fig, axes = plt.subplots(1, len(steps), figsize=(3.6 * len(steps), 3.6), squeeze=False)
     for col, step in enumerate(steps):
         ax = axes[0, col]
         for k, (name, algo, *_rest) in enumerate(runs):
             atoms, weights, q = readings[k][col]
-            xs, ys = _staircase_xy(atoms, weights)
+            xs, ys = staircase_xy(atoms, weights)
             ax.step(xs, ys, where="pre", color=f"C{k}", lw=1.5, label=f"{name}: Q {q:.1f}")
             if "fqf" in algo:  # the learned fractions (the ends of its steps), as ticks along the bottom
                 ax.plot(xs[1:-1], np.zeros(len(xs) - 2), "|", color=f"C{k}", ms=14, mew=2,
