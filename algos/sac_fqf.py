@@ -488,6 +488,7 @@ def train(args: Args) -> dict:
     huber_terms = compiled_kernel(quantile_huber_terms, args.compile)
     critic_params, target_params = list(critic.parameters()), list(critic_target.parameters())
     frozen_critic = frozen_view(critic)
+    width = args.target_atom_weights == "width"  # each target atom weighs its step's width (else 1/N)
 
     def update_critic(obs, actions, rewards, next_obs, terminated):
         """One step of the critics (Adam, quantile Huber loss) and of the FPNs (RMSprop, fraction loss)
@@ -504,17 +505,15 @@ def train(args: Args) -> dict:
                 next_quantiles = critic_target(next_features, midpoint_fractions(next_taus))  # (C, B, N)
                 next_q = fqf_q_value(next_taus, next_quantiles)  # (C, B)
                 next_atoms = lower_critic_atoms(next_quantiles, next_q)  # (B, N)
-                next_widths = lower_critic_atoms(fraction_widths(next_taus), next_q)  # (B, N): of the atoms' steps
+                next_widths = lower_critic_atoms(fraction_widths(next_taus), next_q) if width else None  # (B, N)
             else:  # `shared`: every target critic at each online critic's tau_hat of (s, a), all C N in one pass
                 at_online = tau_hats.transpose(0, 1).flatten(1).expand(args.n_critics, -1, -1)  # (C, B, C * N)
                 next_atoms = shared_target_atoms(critic_target(next_features, at_online), taus.detach())  # (C, B, N)
-                next_widths = fraction_widths(taus.detach())  # (C, B, N)
-            # `width`: each atom weighs its step's width
-            atom_weights = next_widths if args.target_atom_weights == "width" else None
+                next_widths = fraction_widths(taus.detach()) if width else None  # (C, B, N)
             target = bellman_target(rewards, terminated, next_atoms, next_log_prob, alpha, args.gamma)
         quantiles = critic(features, tau_hats)  # (C, B, N)
         # the sum over critics of each critic's loss: the function averages over its leading dims
-        critic_loss = quantile_huber_loss(quantiles, target, tau_hats, args.kappa, huber_terms, atom_weights) * args.n_critics
+        critic_loss = quantile_huber_loss(quantiles, target, tau_hats, args.kappa, huber_terms, next_widths) * args.n_critics
         with torch.no_grad():  # F^-1 at the inner fractions: only the FPN's gradient needs them
             quantiles_at_taus = critic(features, taus[..., 1:-1])  # (C, B, N-1)
         w1_gradient = fraction_gradient(quantiles_at_taus, quantiles)

@@ -86,8 +86,28 @@ def broken_compile(fn, **kwargs):
 
 
 def tiny_for(name) -> dict:
-    """TINY for one script: the IQN and FQF critics also get a small fraction-embedding width."""
-    return dict(TINY) if _script_name(name).endswith("_qr") else dict(TINY, embedding_dim=32)
+    """TINY for one script: the IQN and FQF critics also get a small fraction-embedding width; the
+    expected-value td3 and sac no quantiles."""
+    script = _script_name(name)
+    if script in ("td3", "sac"):
+        return {key: value for key, value in TINY.items() if key != "n_quantiles"}
+    return dict(TINY) if script.endswith("_qr") else dict(TINY, embedding_dim=32)
+
+
+def tiny_trained_runs(tmp_path_factory, prefix: str, run_args: dict, default_env: str):
+    """get(name, env_id=default_env) -> the folder of a finished tiny run (tiny_for(name) and run_args),
+    trained in this process once per (name, env_id) for the fixture that holds `get`."""
+    cache = {}
+
+    def get(name, env_id=default_env):
+        if (name, env_id) not in cache:
+            out = tmp_path_factory.mktemp(f"{prefix}_{name}")
+            train_in_process(load_algo(name), dict(tiny_for(name), env=env_id, **run_args, output_dir=str(out),
+                                                   run_name="run"))
+            cache[name, env_id] = out / "run"
+        return cache[name, env_id]
+
+    return get
 
 
 @pytest.fixture

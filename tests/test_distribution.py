@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.conftest import ALGOS, REPO_ROOT, TINY, load_algo, tiny_for, train_in_process
+from tests.conftest import ALGOS, REPO_ROOT, TINY, load_algo, tiny_for, tiny_trained_runs, train_in_process
 
 BASELINES = ["td3", "sac"]
 ONE_EVAL = dict(total_timesteps=300, learning_starts=100, eval_freq=300, eval_episodes=1)
@@ -27,24 +27,10 @@ def distribution_module():
     return distribution
 
 
-def tiny_args(name) -> dict:
-    return {k: v for k, v in TINY.items() if k != "n_quantiles"} if name in BASELINES else tiny_for(name)
-
-
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """trained(name, env_id) -> the folder of a finished ONE_EVAL run, made once per module."""
-    cache = {}
-
-    def get(name, env_id=TASK):
-        if (name, env_id) not in cache:
-            out = tmp_path_factory.mktemp(f"dist_{name}")
-            train_in_process(load_algo(name), dict(tiny_args(name), env=env_id, **ONE_EVAL, output_dir=str(out),
-                                                   run_name="run"))
-            cache[name, env_id] = out / "run"
-        return cache[name, env_id]
-
-    return get
+    return tiny_trained_runs(tmp_path_factory, "dist", ONE_EVAL, TASK)
 
 
 # ---------------------------------------------------------------------------------------------

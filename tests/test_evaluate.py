@@ -12,7 +12,7 @@ import imageio_ffmpeg
 import pytest
 import torch
 
-from tests.conftest import ALGOS, REPO_ROOT, load_algo, tiny_for, train_in_process
+from tests.conftest import ALGOS, REPO_ROOT, tiny_trained_runs
 
 # One evaluation, at the last step: evaluate.py's default seed then replays exactly those episodes.
 ONE_EVAL = dict(total_timesteps=300, learning_starts=100, eval_freq=300, eval_episodes=2)
@@ -22,19 +22,9 @@ EPISODE = re.compile(r"^episode (\d+): return (\S+), length (\d+)$", re.M)
 
 @pytest.fixture(scope="module")
 def tiny_runs(tmp_path_factory):
-    """tiny_runs(name, env_id) -> the run folder of a finished ONE_EVAL run, made once per module."""
-    cache = {}
-
-    def get(name, env_id="Pendulum-v1"):
-        if (name, env_id) not in cache:
-            out = tmp_path_factory.mktemp(f"eval_{name}")
-            # trained in this process (the command line is tested elsewhere), evaluated by algos/evaluate.py's
-            train_in_process(load_algo(name), dict(tiny_for(name), env=env_id, **ONE_EVAL, output_dir=str(out),
-                                                   run_name="run"))
-            cache[name, env_id] = out / "run"
-        return cache[name, env_id]
-
-    return get
+    """tiny_runs(name, env_id) -> the run folder of a finished ONE_EVAL run (trained in this process:
+    the command line is tested elsewhere), made once per module."""
+    return tiny_trained_runs(tmp_path_factory, "eval", ONE_EVAL, "Pendulum-v1")
 
 
 def summary(proc):
