@@ -22,14 +22,11 @@ last row holds (computed on the CPU; a GPU-trained run's eval.csv came from GPU 
 --cuda repeats).
 
 Video: --video DIR writes one MP4 per episode (<algo>-episode-<i>.mp4, one frame after the reset
-and one per step) with gymnasium's RecordVideo on an environment made with render_mode="rgb_array"
-(PyBullet renders with its CPU renderer, headless), which utils.envs.make_env passes to gym.make:
-the recorded environment is the one the script trains on, with its checks and wrappers. RecordVideo
-writes with moviepy, which writes through imageio-ffmpeg: its PyPI wheel carries a static ffmpeg
-binary, so no system ffmpeg is needed
-(requirements.txt pins moviepy 2.2.1, the release gymnasium 1.4's RecordVideo is written against;
-it caps pillow below 12, hence pillow 11.3.0). Pendulum-v1 and the other classic-control tasks
-render with pygame (in requirements.txt; offscreen: SDL's dummy video driver, no display needed).
+and one per step; utils.video, through imageio-ffmpeg's own ffmpeg binary) of an environment made
+with render_mode="rgb_array" (PyBullet renders with its CPU renderer, headless), which
+utils.envs.make_env passes to gym.make: the recorded environment is the one the script trains on,
+with its checks and wrappers. Pendulum-v1 and the other classic-control tasks render with pygame (in
+requirements.txt; offscreen: SDL's dummy video driver, no display needed).
 
 What the critic believes (utils/distribution.py): --distribution, with --video, draws beside each
 frame a panel of the critic's return distribution Z(s_t, a_t) (its staircase quantile function, Q)
@@ -52,10 +49,8 @@ import argparse
 import importlib.util
 import json
 import math
-import os
 import re
 import sys
-import warnings
 from pathlib import Path
 
 ALGOS_DIR = Path(__file__).resolve().parent
@@ -171,8 +166,6 @@ def make_env(env_id: str, video_dir, config=None):
     from utils.envs import make_env as make_script_env
 
     noise = {name: (config or {}).get(name, 0.0) for name in NOISE_FLAGS}
-    if video_dir is not None:  # pygame (classic control's renderer) would look for a display, and print
-        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # 'error: XDG_RUNTIME_DIR ...' where there is none
     try:
         return make_script_env(env_id, render_mode=None if video_dir is None else "rgb_array", **noise)
     except ScriptError as e:
@@ -185,11 +178,11 @@ def run_episodes(actor, env, episodes: int, seed: int, device, video_dir=None, a
     import torch
 
     from utils.envs import to_env_action
+    from utils.video import EpisodeVideos
 
     env.reset(seed=seed + EVAL_SEED_OFFSET)  # train()'s one seeded reset, then unseeded ones
-    if video_dir is not None:
-        # wrapped after the seeded reset, so that reset is no 1-frame video of its own
-        env = gym.wrappers.RecordVideo(env, str(video_dir), episode_trigger=lambda episode: True, name_prefix=algo)
+    if video_dir is not None:  # wrapped after the seeded reset, so that reset is no 1-frame video of its own
+        env = EpisodeVideos(env, str(video_dir), trigger=lambda episode: True, name_prefix=algo)
     results = []
     try:
         for _ in range(episodes):
@@ -204,11 +197,9 @@ def run_episodes(actor, env, episodes: int, seed: int, device, video_dir=None, a
                 done = terminated or truncated
             results.append((total, length))
     except gym.error.DependencyNotInstalled as e:
-        with warnings.catch_warnings():  # RecordVideo's 'zero frames' warning would be a second line
-            warnings.simplefilter("ignore")
-            env.close()
+        env.close()
         raise UserError(f"--video cannot render this environment: {str(e).splitlines()[0]}") from None
-    env.close()  # RecordVideo writes the last episode's file here
+    env.close()
     return results
 
 

@@ -1,12 +1,70 @@
-"""--capture-video (utils.run, once): the first episode of every --video-freq-th evaluation as an MP4
-in the run folder's videos/, with the evaluations themselves unchanged."""
+"""utils.video's recorder, and --capture-video (utils.run, once): the first episode of every
+--video-freq-th evaluation as an MP4 in the run folder's videos/, with the evaluations themselves unchanged."""
 
 import importlib.util
 
+import gymnasium as gym
+import imageio.v3 as iio
 import imageio_ffmpeg
+import numpy as np
 import pytest
 
 from tests.conftest import load_algo, tiny_for, train_in_process
+
+class Gray(gym.Env):
+    """Episodes of 7 steps; frame i of an episode (0: after the reset) is 49 x 65 of gray 30 i."""
+
+    metadata = {"render_fps": 10}
+    observation_space = gym.spaces.Box(-1.0, 1.0, (1,))
+    action_space = gym.spaces.Box(-1.0, 1.0, (1,))
+    render_mode = "rgb_array"
+
+    def reset(self, *, seed=None, options=None):
+        self.t = 0
+        return np.zeros(1, dtype=np.float32), {}
+
+    def step(self, action):
+        self.t += 1
+        return np.zeros(1, dtype=np.float32), 0.0, self.t == 7, False, {}
+
+    def render(self):
+        return np.full((49, 65, 3), 30 * self.t, dtype=np.uint8)
+
+
+def test_recorder_writes_every_frame_of_the_episodes_it_is_asked_for(tmp_path):
+    from utils.video import EpisodeVideos
+
+    env = EpisodeVideos(Gray(), str(tmp_path / "videos"), trigger=lambda k: k % 2 == 0, name_prefix="a")
+    for k in range(3):
+        env.name_prefix = f"p{k}"  # read at the reset
+        env.reset()
+        for _ in range(7):
+            env.step(np.zeros(1))
+        if k == 0:  # complete when its episode ends, before any close()
+            frames = iio.imread(tmp_path / "videos" / "p0-episode-0.mp4", index=None)
+    env.close()
+    assert sorted(p.name for p in (tmp_path / "videos").iterdir()) == ["p0-episode-0.mp4", "p2-episode-2.mp4"]
+    assert frames.shape == (8, 48, 64, 3)  # the reset's frame and one per step, cropped to even sides
+    assert np.abs(frames.mean(axis=(1, 2, 3)) - 30 * np.arange(8)).max() < 3  # in order (H.264 is lossy)
+    n_frames, secs = imageio_ffmpeg.count_frames_and_secs(str(tmp_path / "videos" / "p2-episode-2.mp4"))
+    assert n_frames == 8 and secs == pytest.approx(0.8, abs=0.05)  # at the task's render_fps
+
+
+def test_a_200_step_pendulum_episode_is_201_frames(tmp_path):
+    """gymnasium's RecordVideo (moviepy) wrote this episode as 200 frames: its last one was lost."""
+    from utils.envs import make_env
+    from utils.video import EpisodeVideos
+
+    env = EpisodeVideos(make_env("Pendulum-v1", render_mode="rgb_array"), str(tmp_path), lambda k: True, "pendulum")
+    env.reset(seed=1)
+    steps, done = 0, False
+    while not done:
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        steps, done = steps + 1, terminated or truncated
+    env.close()
+    assert steps == 200
+    assert imageio_ffmpeg.count_frames_and_secs(str(tmp_path / "pendulum-episode-0.mp4"))[0] == 201
+
 
 # PyBullet renders it headless; an untrained policy drops the pole within a few dozen steps, and
 # its reward is 1 per step, so each evaluation episode's return is its length
@@ -35,9 +93,7 @@ def test_videos_of_every_second_evaluation_and_same_evaluations(read_eval_csv, t
         mean, std = float(row[1]), float(row[2])
         lengths = {round(mean - std), round(mean + std)}  # the two episodes' returns are their lengths
         n_frames, _ = imageio_ffmpeg.count_frames_and_secs(str(path))
-        # the frame after the reset, then one per step; moviepy's writer may drop the last one (it
-        # counts frames as duration x fps in floating point: 14 frames at 60 fps can come out as 13)
-        assert any(n_frames in (length, length + 1) for length in lengths), (n_frames, lengths)
+        assert any(n_frames == length + 1 for length in lengths), (n_frames, lengths)  # after the reset, each step
 
 
 @pytest.mark.skipif(importlib.util.find_spec("pygame") is not None, reason="pygame is installed: Pendulum renders")

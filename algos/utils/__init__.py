@@ -12,6 +12,8 @@ distribution is imported by evaluate.py and bench/ only).
     distribution the critic's return distribution as pictures (evaluate.py --distribution,
                  --distribution-plot; bench/experiments/quantile_functions.py), on calibration's hooks
     risk         the distortions of fractions (--risk) and their inverses
+    video        MP4s of episodes, one frame after the reset and one per step (--capture-video,
+                 evaluate.py --video, distribution's panels)
     tracking     Weights & Biases (--track)
     naming       the setting label of a run's folder (no torch: bench/plots/runs.py reads it)
     checks       UserError (one `error:` line, exit 2) and the checks of the flags

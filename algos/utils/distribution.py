@@ -28,6 +28,7 @@ import torch
 
 from utils.calibration import calibration_horizon
 from utils.envs import to_env_action
+from utils.video import Mp4Writer, even
 
 BANDS = (0.5, 0.9)  # the central bands of the fan chart, and the coverage it reports
 LEVEL_TOLERANCE = 1e-6  # float32 cumulative weights: 0.25 may sum to 0.2499999
@@ -261,32 +262,18 @@ class Panel:
         plt.close(self.fig)
 
 
-def even(frame: np.ndarray) -> np.ndarray:
-    """The frame cropped to even height and width (yuv420p needs both)."""
-    return frame[: frame.shape[0] // 2 * 2, : frame.shape[1] // 2 * 2]
-
-
 def write_distribution_video(episode: Episode, path: str, fps: float, algo: str):
-    """The MP4 (H.264 through imageio-ffmpeg's own ffmpeg): frame t is the task beside the panel of step t
-    (the reset's frame with step 0's, the action of step 0 is taken from it; the frame after the last
-    step with the last step's), one frame after the reset and one per step."""
-    import imageio_ffmpeg
-
+    """The MP4 (utils.video): frame t is the task beside the panel of step t (the reset's frame with step
+    0's, the action of step 0 is taken from it; the frame after the last step with the last step's), one
+    frame after the reset and one per step."""
     frames = [even(f) for f in episode.frames]
-    panel = Panel(episode, frames[0].shape[0], algo)
-    writer = None
+    panel, writer = Panel(episode, frames[0].shape[0], algo), Mp4Writer(path, fps)
     try:
         for t, frame in enumerate(frames):
-            composed = np.ascontiguousarray(np.concatenate([frame, panel.draw(min(t, episode.length - 1))], axis=1))
-            if writer is None:
-                writer = imageio_ffmpeg.write_frames(path, (composed.shape[1], composed.shape[0]), fps=fps,
-                                                     codec="libx264", macro_block_size=2, ffmpeg_log_level="error")
-                writer.send(None)  # start the encoder
-            writer.send(composed)
+            writer.add(np.concatenate([frame, panel.draw(min(t, episode.length - 1))], axis=1))
     finally:
         panel.close()
-        if writer is not None:
-            writer.close()
+        writer.close()
 
 
 def fan_chart(episode: Episode, path: str, title: str) -> dict:

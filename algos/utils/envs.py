@@ -1,6 +1,7 @@
 """The environments of a run: gym.make with the checks a tanh policy needs, the stochastic tasks,
 the map from the normalised action box to the task's, and the evaluation episodes."""
 
+import os
 from typing import Optional
 
 import gymnasium as gym
@@ -13,7 +14,7 @@ from utils.checks import UserError
 
 def make_env(env_id: str, render_mode: Optional[str] = None, **noise) -> gym.Env:
     """gym.make, with the Bullet ids registered when one is asked for; a user mistake becomes a UserError. render_mode goes
-    to gym.make (algos/evaluate.py --video records with "rgb_array"); noise, the NOISE_FLAGS' values,
+    to gym.make ("rgb_array": evaluate.py --video, --capture-video); noise, the NOISE_FLAGS' values,
     makes the task stochastic (make_stochastic)."""
     bullet_missing = False
     if "Bullet" in env_id:  # only the Bullet tasks need pybullet (a GPU node may lack it)
@@ -21,6 +22,8 @@ def make_env(env_id: str, render_mode: Optional[str] = None, **noise) -> gym.Env
             import pybullet_envs_gymnasium  # noqa: F401  (registers HopperBulletEnv-v0 and friends)
         except ImportError:
             bullet_missing = True
+    if render_mode == "rgb_array":  # pygame (classic control's renderer) would look for a display and
+        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # print 'error: XDG_RUNTIME_DIR ...' where there is none
     try:
         # only when asked: a custom env class need not take render_mode
         env = gym.make(env_id, **({"render_mode": render_mode} if render_mode else {}))

@@ -29,7 +29,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Optional
 
-import gymnasium as gym
 import numpy as np
 import torch
 import tyro
@@ -45,6 +44,7 @@ from utils.envs import check_renders, evaluate, make_env
 from utils.naming import run_name
 from utils.risk import check_risk, risk_parameter
 from utils.tracking import start_tracking, track_new_videos
+from utils.video import EpisodeVideos
 
 
 @dataclass
@@ -287,8 +287,8 @@ class Run:
         self.eval_env.reset(seed=args.seed + 10_000 + self.start_step)
         if args.capture_video:  # wrapped after the seeded reset: its episode k is the (k mod eval_episodes)-th of an evaluation
             every = args.eval_episodes * args.video_freq
-            self.eval_env = gym.wrappers.RecordVideo(self.eval_env, os.path.join(self.dir, "videos"),
-                                                     episode_trigger=lambda episode: episode % every == 0)
+            self.eval_env = EpisodeVideos(self.eval_env, os.path.join(self.dir, "videos"),
+                                          trigger=lambda episode: episode % every == 0, name_prefix="eval")
         obs, _ = self.env.reset(seed=args.seed + self.start_step)
         self.started = time.time() - self.elapsed
         self.bar = tqdm(total=args.total_timesteps, initial=self.start_step, unit="step", dynamic_ncols=True,
@@ -308,7 +308,7 @@ class Run:
         args = self.args
         self.nonfinite.check()  # a non-finite update must not reach model.pt or the checkpoint
         if args.capture_video:
-            self.eval_env.name_prefix = f"eval-step{step}"  # RecordVideo names the file when the episode starts
+            self.eval_env.name_prefix = f"eval-step{step}"  # the file is named when its episode starts
         self.last_eval = evaluate(actor, self.eval_env, args.eval_episodes, self.device)
         self.eval_csv.writerow([step, f"{self.last_eval[0]:.4f}", f"{self.last_eval[1]:.4f}", f"{time.time() - self.started:.2f}"])
         self.eval_file.flush()
@@ -352,7 +352,7 @@ class Run:
         self.writer.close()
         self.eval_file.close()
         self.env.close()
-        self.eval_env.close()  # RecordVideo writes its last video here
+        self.eval_env.close()
         for close in self.closing:
             close()
         if self.tracker is not None:

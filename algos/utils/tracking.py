@@ -27,7 +27,7 @@ def start_tracking(args, algo: str, run_dir: str):
 
 
 def track_new_videos(tracker, video_dir: str, logged: set):
-    """--track with --capture-video: send the MP4s RecordVideo has finished since the last call."""
+    """--track with --capture-video: send the MP4s finished since the last call (utils.video)."""
     import wandb
 
     for name in sorted(os.listdir(video_dir)) if os.path.isdir(video_dir) else []:
