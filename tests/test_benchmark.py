@@ -910,6 +910,22 @@ def test_missing_runs_count_a_baseline_once_per_env_and_seed(plot_module, plot_r
         f"{run_name(folder, 'sac_qr', 7, 3)}: not started", f"{run_name(folder, 'sac_qr', 51, 3)}: not started"]
 
 
+def test_a_sweep_may_continue_with_other_calibration_flags_only(sweep_module, tmp_path):
+    def record(*extra, steps=100):
+        settings = sweep_module.Settings(str(tmp_path), steps, 50, 1, list(extra), sys.executable, "algos")
+        sweep_module.record_sweep(settings, [sweep_module.Run(ENV, "td3_qr", 7, 1)])
+        return json.loads((tmp_path / "sweep.json").read_text())["settings"]["extra_args"]
+
+    assert record("--checkpoint-freq", "50") == ["--checkpoint-freq", "50"]
+    later = ["--calibration-freq", "1000", "--checkpoint-freq", "50", "--calibration-episodes=3"]
+    assert record(*later, steps=200) == later  # the latest kept
+    for other in (["--checkpoint-freq", "60"], ["--checkpoint-freq", "50", "--gamma", "0.9"],
+                  ["--calibration-freq", "1000"]):
+        with pytest.raises(sweep_module.UserError, match="other settings"):
+            record(*other, steps=200)
+    assert sweep_module.without_measurement_flags(later) == ["--checkpoint-freq", "50"]
+
+
 def test_a_sweep_continues_to_a_larger_total(tmp_path, assert_error_exit):
     """The same command with a larger --total-timesteps continues every finished run of the folder from its
     last checkpoint (issue 38); a smaller one is refused in one line, and leaves the runs as they were."""

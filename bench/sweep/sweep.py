@@ -23,7 +23,8 @@ eval.csv, ..., and summary.json when it has finished). The rules, the same local
   the least busy, round robin; gpu_slots says how they are found);
 - OUTPUT_DIR/sweep.json records the settings every run of the folder shares (steps, evaluation,
   extra flags) and the runs asked for; a sweep with other settings into the same folder is refused,
-  so one folder never mixes configurations.
+  so one folder never mixes configurations (the calibration flags, which change no run, may change:
+  MEASUREMENT_FLAGS; sweep.json keeps the latest).
 """
 
 import argparse
@@ -113,9 +114,37 @@ class Settings:
         ]
 
     def shared(self) -> dict:
-        """The settings that must agree between all sweeps into one folder."""
+        """The settings that must agree between all sweeps into one folder (but the steps, and the
+        measurement flags among extra_args: agree())."""
         return {"total_timesteps": self.total_timesteps, "eval_freq": self.eval_freq,
                 "eval_episodes": self.eval_episodes, "extra_args": self.extra_args}
+
+
+# Flags that change what a run measures, not the run: calibration draws on its own environment and
+# generators, and eval.csv is the same with it and without (tests/test_calibration.py). A sweep continued
+# with other values of them (a 200k-step continuation calibrating every 10k steps) is the same sweep.
+MEASUREMENT_FLAGS = ("--calibration-freq", "--calibration-episodes")
+
+
+def without_measurement_flags(extra: list) -> list:
+    """extra_args less MEASUREMENT_FLAGS and their values (`--flag V` or `--flag=V`)."""
+    kept, skip_value = [], False
+    for arg in extra:
+        if skip_value:
+            skip_value = False
+        elif arg.partition("=")[0] in MEASUREMENT_FLAGS:
+            skip_value = "=" not in arg
+        else:
+            kept.append(arg)
+    return kept
+
+
+def agree(old: dict, new: dict) -> bool:
+    """Two sweeps' shared() settings may share a folder: the same but for the steps and the measurement flags."""
+    def key(settings):
+        return {**{k: v for k, v in settings.items() if k != "total_timesteps"},
+                "extra_args": without_measurement_flags(settings["extra_args"])}
+    return key(old) == key(new)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -202,8 +231,7 @@ def record_sweep(settings: Settings, runs: list):
     if path.exists():
         with open(path) as f:
             old = json.load(f)
-        others = {key: value for key, value in old["settings"].items() if key != "total_timesteps"}
-        if others != {key: value for key, value in settings.shared().items() if key != "total_timesteps"}:
+        if not agree(old["settings"], settings.shared()):
             raise UserError(f"{settings.output_dir} holds a sweep with other settings {old['settings']}, "
                             f"not {settings.shared()}: use another --output-dir")
         if settings.total_timesteps < old["settings"]["total_timesteps"]:  # a larger total continues the runs
