@@ -12,6 +12,7 @@ import contextlib
 import csv
 import importlib.util
 import io
+import json
 import os
 import shutil
 import subprocess
@@ -272,6 +273,27 @@ def assert_error_exit():
         return lines[0]
 
     return check
+
+
+def write_run_folder(run: Path, config: dict, returns, eval_every=1000, scalars=None, summary=None) -> Path:
+    """A run folder as the scripts write it, for the readers of bench/ (plots, peers, experiments):
+    config.json, eval.csv (one evaluation of each return every eval_every steps), TensorBoard scalars
+    ({tag: [(step, value), ...]}) and, for a finished run, summary.json (summary: its contents)."""
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps(config))
+    with open(run / "eval.csv", "w", newline="") as f:
+        csv.writer(f).writerows([["step", "mean_return", "std_return", "wall_time"],
+                                 *[[eval_every * (k + 1), r, 0.0, float(k)] for k, r in enumerate(returns)]])
+    if scalars:
+        from torch.utils.tensorboard import SummaryWriter
+
+        with SummaryWriter(str(run)) as writer:
+            for tag, points in scalars.items():
+                for step, value in points:
+                    writer.add_scalar(tag, value, step)
+    if summary is not None:
+        (run / "summary.json").write_text(json.dumps(summary))
+    return run
 
 
 def read_rows(path) -> list:

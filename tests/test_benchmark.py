@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.conftest import load_bench
+from tests.conftest import load_bench, write_run_folder
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 BENCHMARK = REPO_ROOT / "benchmark.sh"
@@ -676,12 +676,8 @@ def test_seed_counts_read_as_english(plot_figures):
 
 
 def write_fake_run(folder: Path, config: dict, returns):
-    """A finished run folder as the scripts write it: config.json, eval.csv, summary.json."""
-    folder.mkdir(parents=True)
-    (folder / "config.json").write_text(json.dumps(config))
-    rows = ["step,mean_return,std_return,wall_time"] + [f"{(i + 1) * 100},{r},0.0,{i}" for i, r in enumerate(returns)]
-    (folder / "eval.csv").write_text("\n".join(rows) + "\n")
-    (folder / "summary.json").write_text(json.dumps({"wall_time": 10.0, "steps": 100 * len(returns)}))
+    """A finished run folder: an evaluation every 100 steps."""
+    write_run_folder(folder, config, returns, eval_every=100, summary={"wall_time": 10.0, "steps": 100 * len(returns)})
 
 
 def test_plot_keeps_risk_and_noise_settings_apart(plot_module, plot_runs, tmp_path):

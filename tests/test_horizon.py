@@ -6,25 +6,15 @@ import json
 
 import numpy as np
 
-from tests.conftest import load_bench
+from tests.conftest import load_bench, write_run_folder
 
 
 def fake_run(folder, algo, seed, returns, q_means=()):
-    """A run folder of evaluations every 10k steps (returns) and a mean predicted quantile logged at
-    the given (step, value) pairs; config.json and eval.csv as the scripts write them."""
-    from torch.utils.tensorboard import SummaryWriter
-
-    run = folder / f"HopperBulletEnv-v0__{algo}__N7__s{seed}"
-    run.mkdir(parents=True)
-    (run / "config.json").write_text(json.dumps({"algo": algo, "env": "HopperBulletEnv-v0", "seed": seed,
-                                                 "n_quantiles": 7}))
-    with open(run / "eval.csv", "w", newline="") as f:
-        csv.writer(f).writerows([["step", "mean_return", "std_return", "wall_time"],
-                                 *[[10_000 * (k + 1), r, 0.0, 1.0] for k, r in enumerate(returns)]])
-    with SummaryWriter(str(run)) as writer:
-        for step, value in q_means:
-            writer.add_scalar("values/q_mean", value, step)
-    return run
+    """A run of evaluations every 10k steps (returns) and a mean predicted quantile logged at the given
+    (step, value) pairs."""
+    return write_run_folder(folder / f"HopperBulletEnv-v0__{algo}__N7__s{seed}",
+                            {"algo": algo, "env": "HopperBulletEnv-v0", "seed": seed, "n_quantiles": 7},
+                            returns, eval_every=10_000, scalars={"values/q_mean": q_means})
 
 
 def test_milestones_and_runaways(tmp_path):

@@ -9,17 +9,12 @@ import sys
 
 import pytest
 
-from tests.conftest import REPO_ROOT, load_bench
+from tests.conftest import REPO_ROOT, load_bench, write_run_folder
 
 
 def fake_run(folder, algo, seed, returns):
-    run = folder / f"Pendulum-v1__{algo}__s{seed}"
-    run.mkdir(parents=True)
-    (run / "config.json").write_text(json.dumps({"algo": algo, "env": "Pendulum-v1", "seed": seed}))
-    with open(run / "eval.csv", "w", newline="") as f:
-        csv.writer(f).writerows([["step", "mean_return", "std_return", "wall_time"],
-                                 *[[1000 * (k + 1), r, 0.0, 1.0] for k, r in enumerate(returns)]])
-    (run / "summary.json").write_text("{}")
+    write_run_folder(folder / f"Pendulum-v1__{algo}__s{seed}", {"algo": algo, "env": "Pendulum-v1", "seed": seed},
+                     returns, summary={})
 
 
 def test_peer_table_scores_and_probability(tmp_path, capsys, monkeypatch):

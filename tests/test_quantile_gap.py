@@ -8,30 +8,21 @@ import math
 import numpy as np
 import pytest
 
-from tests.conftest import load_bench
+from tests.conftest import load_bench, write_run_folder
 
 
 def fake_run(folder, algo, seed, returns, alphas=(), entropy=None, calibration=None):
-    """A finished run folder: config.json, eval.csv, summary.json, and TensorBoard scalars: the alpha
-    and the alpha loss SAC logs for a policy of the given entropy, -log(alpha) (-entropy - dim(A));
-    calibration: a calibration.csv whose mean_error is that at steps 45000 and 50000."""
-    from torch.utils.tensorboard import SummaryWriter
-
-    run = folder / f"HopperBulletEnv-v0__{algo}__N7__s{seed}"
-    run.mkdir(parents=True)
-    (run / "config.json").write_text(json.dumps({"algo": algo, "env": "HopperBulletEnv-v0", "seed": seed,
-                                                 "n_quantiles": 7}))
-    with open(run / "eval.csv", "w", newline="") as f:
-        csv.writer(f).writerows([["step", "mean_return", "std_return", "wall_time"],
-                                 *[[1000 * (k + 1), r, 0.0, 1.0] for k, r in enumerate(returns)]])
-    with SummaryWriter(str(run)) as writer:
-        for k, alpha in enumerate(alphas):
-            step = 41_000 + 100 * k
-            writer.add_scalar("losses/alpha", alpha, step)
-            writer.add_scalar("losses/alpha_loss", -math.log(alpha) * (-entropy - 3), step)
+    """A finished run of evaluations every 1000 steps, with the alpha and the alpha loss SAC logs for a
+    policy of the given entropy, -log(alpha) (-entropy - dim(A)); calibration: a calibration.csv whose
+    mean_error is that at steps 45000 and 50000."""
+    steps = [41_000 + 100 * k for k in range(len(alphas))]
+    run = write_run_folder(folder / f"HopperBulletEnv-v0__{algo}__N7__s{seed}",
+                           {"algo": algo, "env": "HopperBulletEnv-v0", "seed": seed, "n_quantiles": 7}, returns,
+                           scalars={"losses/alpha": list(zip(steps, alphas)),
+                                    "losses/alpha_loss": [(step, -math.log(a) * (-entropy - 3)) for step, a in zip(steps, alphas)]},
+                           summary={})
     if calibration is not None:
         (run / "calibration.csv").write_text(f"step,w1,mean_error\n45000,1,{calibration}\n50000,1,{calibration}\n")
-    (run / "summary.json").write_text("{}")
     return run
 
 
