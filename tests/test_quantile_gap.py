@@ -61,7 +61,7 @@ def test_the_ladder_table_and_the_entropy(tmp_path, monkeypatch):
     mechanisms = (tmp_path / "out" / "mechanisms.md").read_text()
     assert "-1.5" in mechanisms and "-12.5" in mechanisms and "-99" not in mechanisms
     # per run, each 10k window from 10k to 50k: the alpha at 41000 and 41100 in the last only
-    assert "| qr seed 4 |  |  | nan nan nan 0.075 | nan nan nan -12.5 | no |" in mechanisms, mechanisms
+    assert "| qr seed 4 |  |  | nan nan nan 0.075 | nan nan nan -12.5 |  | no |" in mechanisms, mechanisms  # no FQF fractions
     # a runaway: the mean predicted quantile above 120, or the calibration bias above +50, over 40001-50000
     assert gap.runs_away({"values/q_mean": (np.array([45_000, 50_000]), np.array([100.0, 150.0]))}) == "yes"
     assert gap.runs_away({"values/q_mean": (np.array([30_000, 50_000]), np.array([500.0, 110.0])),

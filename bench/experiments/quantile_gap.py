@@ -84,7 +84,7 @@ LADDER_RUNS = ["docs/figures/quantile_gap/runs.csv", "docs/figures/quantile_gap_
 # calibration column and line, their training and eval.csv unaffected
 OFF_FRACTION_CALIBRATION = {("iqn_fixed", 1), ("iqn_fixed", 2), ("iqn_fixed", 3)}
 WINDOWS = [(10_000, 20_000), (20_000, 30_000), (30_000, 40_000), (40_000, 50_000)]  # the per-run table's
-PER_RUN = ["losses/critic_loss", "values/q_mean", "losses/alpha", "calibration"]
+PER_RUN = ["losses/critic_loss", "values/q_mean", "losses/alpha", "calibration", "values/fraction_tv_from_uniform"]
 SCALARS = [("losses/critic_loss", "critic loss"), ("values/q_mean", "mean predicted quantile"),
            ("losses/alpha", "alpha"), ("entropy", "policy entropy (from the alpha loss)"),
            ("calibration", "calibration: predicted Q - mean return"),
