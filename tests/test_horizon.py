@@ -30,6 +30,8 @@ def test_milestones_and_runaways(tmp_path):
     # seed 1 runs away between 40k and 50k (mean quantile 150 > 120), seed 2 only after 50k
     fake_run(main, "sac_fqf", 1, [10] * 10, q_means=[(45_000, 150.0), (95_000, 100.0)])
     fake_run(main, "sac_fqf", 2, [20] * 5, q_means=[(45_000, 80.0)])  # 50k steps only
+    fake_run(main, "sac_iqn", 1, [50] * 10)
+    fake_run(main, "sac_iqn", 2, [50] * 10)
     fake_run(width, "sac_fqf", 1, [300] * 10)
     out = tmp_path / "out"
     assert horizon.main([str(main), str(width), "--out", str(out), "--milestones", "50000", "100000", "--reps", "50"]) == 0
@@ -41,7 +43,27 @@ def test_milestones_and_runaways(tmp_path):
     assert "| sac_qr | 2 | 1: 100.0 2: 200.0 |" in table
     # P(sac_qr > sac_fqf): every pair won
     assert "| sac_qr | 1.00 [" in table
+    at_50k, at_100k = table.split("### 100k steps")
+    # sac_qr (100, 200) above sac_fqf (10, 20): 4 of 4 pairs; of the C(4, 2) = 6 splits only the
+    # observed one wins all 4; the IQM of two scores is their mean: 150 - 15
+    assert "| sac_qr above sac_fqf | 4 of 4 | 1/6 = 0.167 | 135.0 |" in at_50k
+    assert "the gap stays: sac_qr above sac_fqf in all 4 pairs" in at_50k
+    # at 100k only sac_fqf seed 1 (10) is there: 150 - 10 = 140 > 135
+    assert "| sac_qr above sac_fqf | 2 of 2 | 1/3 = 0.333 | 140.0 |" in at_100k
+    assert "the gap grows: sac_qr above sac_fqf in all 2 pairs, IQM difference 140.0 (larger than 135.0 at 50k)" in at_100k
     mechanisms = (out / "mechanisms.md").read_text()
     assert "| sac_fqf | 1 of 2 (seeds 1) | 0 of 1 |" in mechanisms, mechanisms
-    assert (out / "curves.png").stat().st_size > 0
+    assert (out / "curves.png").stat().st_size > 0 and (out / "mechanisms.png").stat().st_size > 0
     assert horizon.main([str(tmp_path / "nothing"), "--out", str(out)]) == 2
+
+
+def test_verdict():
+    verdict = load_bench("experiments.horizon").verdict
+    pairs = [("sac_qr", "sac_fqf"), ("sac_qr", "sac_iqn"), ("sac_iqn", "sac_fqf")]
+    holds_half = {pair: (0.6, 0.3, 0.9) for pair in pairs}
+    assert verdict(holds_half, 9, 9, 500.0, 1000.0).startswith("level")
+    # one interval above 0.5 and sac_qr above sac_fqf in 8 of 9 pairs: neither rule
+    one_above = {**holds_half, pairs[1]: (0.9, 0.6, 1.0)}
+    assert verdict(one_above, 8, 9, 500.0, 1000.0).startswith("neither")
+    assert verdict(one_above, 9, 9, 500.0, 1000.0).startswith("the gap stays")
+    assert verdict(one_above, 9, 9, 1500.0, 1000.0).startswith("the gap grows")

@@ -11,12 +11,17 @@ or before M (the sweeps' score at M steps), for every run that has reached M. Wr
 
 - milestones.md / .csv: per milestone and agent, every run's score (seed: score), the IQM with its
   stratified bootstrap 95% CI, and P(X > Y) with its CI for every pair of agents;
+- milestones.md also holds, per milestone, the comparisons the page decided before the runs (DECIDED:
+  pairs won of all pairs, the exact one-sided rank test's p, the IQM difference) and what the page's
+  rule reads off them (verdict): the strategies level, the 50k gap staying, or growing;
 - mechanisms.md: per run and 10k window, the mean predicted quantile, the calibration bias (the
   critic's Q minus the mean of its rollouts' returns), alpha, and FQF's fractions' total variation
   from equal; and per milestone the runs whose critic has run away in the 10k steps before it (the
   quantile-gap page's definition: mean predicted quantile above 120 or calibration bias above +50);
 - curves.png: the evaluation return over the steps per agent, the mean over its seeds with the band
-  from the lowest to the highest seed.
+  from the lowest to the highest seed;
+- mechanisms.png: the mean predicted quantile and the calibration bias over the steps per agent (mean
+  over its seeds), the runaway thresholds dashed.
 """
 
 import argparse
@@ -29,7 +34,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:  # run as a file: the project root on the path, for `import bench.*`
     sys.path.insert(0, str(ROOT))
-from bench.experiments.quantile_gap import RUNAWAY_BIAS, RUNAWAY_Q, scalars  # noqa: E402
+from bench.experiments.quantile_gap import RUNAWAY_BIAS, RUNAWAY_Q, pairs_won, rank_test, scalars, smooth  # noqa: E402
 from bench.plots.runs import load_runs  # noqa: E402
 from bench.plots.stats import improvement_estimates, iqm_estimates  # noqa: E402
 
@@ -38,6 +43,8 @@ WINDOW = 10_000  # the mechanisms' window
 MILESTONES = [50_000, 100_000, 150_000, 200_000]
 MECHANISMS = [("values/q_mean", "mean predicted quantile"), ("calibration", "calibration bias"),
               ("losses/alpha", "alpha"), ("values/fraction_tv_from_uniform", "FQF fractions' TV from equal")]
+# the page's decided comparisons: the three fraction strategies in their 50k order, X above Y
+DECIDED = [("sac_qr", "sac_fqf"), ("sac_qr", "sac_iqn"), ("sac_iqn", "sac_fqf")]
 
 
 def agent_name(algo: str, folder: Path, first: Path) -> str:
@@ -67,6 +74,19 @@ def runs_away_before(run_scalars: dict, milestone: int) -> bool:
     return bool((not np.isnan(q) and q > RUNAWAY_Q) or (not np.isnan(bias) and bias > RUNAWAY_BIAS))
 
 
+def verdict(poi: dict, qr_fqf_won: float, pairs: int, gap: float, gap_50k: float) -> str:
+    """The page's rule, decided before the runs, at one milestone: every P(X > Y) interval between
+    sac_qr, sac_iqn and sac_fqf holds 0.5 -> level; sac_qr above sac_fqf in every pair -> the gap
+    stays, or grows where its IQM difference (gap) is larger than at 50k (gap_50k); else neither."""
+    if all(low <= 0.5 <= high for _, low, high in poi.values()):
+        return "level: every P(X > Y) interval between the three holds 0.5, as the paper finds"
+    if qr_fqf_won == pairs:
+        grows = gap > gap_50k
+        return (f"the gap {'grows' if grows else 'stays'}: sac_qr above sac_fqf in all {pairs} pairs, "
+                f"IQM difference {gap:.1f} ({'larger' if grows else 'not larger'} than {gap_50k:.1f} at 50k)")
+    return "neither rule holds: not level, and sac_qr not above sac_fqf in every pair"
+
+
 def fmt(estimate) -> str:
     return f"{estimate[0]:.2f} [{estimate[1]:.2f}, {estimate[2]:.2f}]"
 
@@ -94,6 +114,7 @@ def main(argv=None) -> int:
         agents[name].sort(key=lambda r: r.seed)
 
     lines, csv_rows = [], [["milestone", "agent", "seed", "score"]]
+    gap_50k = None
     for milestone in args.milestones:
         scores = {}
         for name in names:
@@ -116,6 +137,23 @@ def main(argv=None) -> int:
             lines += ["", "| P(X > Y) [95% CI] | " + " | ".join(scores) + " |", "|---|" + "---|" * len(scores)]
             lines += [f"| {x} | " + " | ".join("" if x == y else fmt(poi[f"{x} > {y}"]) for y in scores) + " |"
                       for x in scores]
+        decided = [(x, y) for x, y in DECIDED if x in arrays and y in arrays]
+        if decided:
+            lines += ["", "Decided comparisons (X above Y):", "",
+                      "| X above Y | pairs won | one-sided rank p | IQM difference |", "|---|---|---|---|"]
+            for x, y in decided:
+                count, total = rank_test(arrays[x][:, 0], arrays[y][:, 0], "above")
+                lines.append(f"| {x} above {y} | {pairs_won(arrays[x][:, 0], arrays[y][:, 0]):g} of "
+                             f"{arrays[x].size * arrays[y].size} | {count}/{total} = {count / total:.3f} | "
+                             f"{iqm[x][0] - iqm[y][0]:.1f} |")
+        if len(decided) == len(DECIDED):
+            gap = iqm["sac_qr"][0] - iqm["sac_fqf"][0]
+            gap_50k = gap if milestone == MILESTONES[0] else gap_50k
+            if gap_50k is not None:
+                qr, iqn, fqf = (arrays[n][:, 0] for n in ("sac_qr", "sac_iqn", "sac_fqf"))
+                rule = verdict({pair: poi[f"{pair[0]} > {pair[1]}"] for pair in DECIDED},
+                               pairs_won(qr, fqf), qr.size * fqf.size, gap, gap_50k)
+                lines += ["", f"By the page's rule: {rule}."]
         lines.append("")
     (args.out / "milestones.md").write_text("\n".join(lines) + "\n")
     with open(args.out / "milestones.csv", "w") as f:
@@ -165,6 +203,25 @@ def main(argv=None) -> int:
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(args.out / "curves.png", dpi=120)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for ax, (tag, label), threshold in zip(axes, MECHANISMS[:2], (RUNAWAY_Q, RUNAWAY_BIAS)):
+        for k, name in enumerate(names):
+            curves = [v[tag] for v in logged[name] if tag in v and len(v[tag][0])]
+            if not curves:
+                continue
+            common = sorted(set.intersection(*(set(s.tolist()) for s, _ in curves)))
+            mean = np.mean([vals[np.searchsorted(s, common)] for s, vals in curves], axis=0)
+            ax.plot(common, smooth(mean, 5) if tag != "calibration" else mean, color=f"C{k}", lw=1.5,
+                    label=f"{name} ({len(curves)} seeds)")
+        ax.axhline(threshold, color="grey", lw=0.8, ls="--")
+        for milestone in args.milestones:
+            ax.axvline(milestone, color="grey", lw=0.5, ls=":")
+        ax.set(xlabel="environment step", title=f"{label} (mean over seeds; dashed: the runaway threshold)")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(args.out / "mechanisms.png", dpi=120)
     plt.close(fig)
     return 0
 
