@@ -8,6 +8,7 @@
     experiments/  one experiment each: risk choice, fraction variance, same outputs, quantile gap, critic spread,
                   the horizon, quantile functions side by side
     paths.py      where the project's parts are, and a script of algos/ as a module (shared by all)
+    errors.py     a user's mistake: one `error:` line and exit status 2 (shared by all)
 
 Each script runs as a file (`python bench/plots/plot.py DIR`); they import each other as `bench.*`.
 """

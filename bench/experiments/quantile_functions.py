@@ -26,11 +26,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:  # run as a file: the project root on the path, for `import bench.*`
     sys.path.insert(0, str(ROOT))
+from bench.errors import UserError  # noqa: E402
 from bench.paths import load_algo  # noqa: E402
-
-
-class UserError(Exception):
-    """A mistake in the input: one line on stderr, exit status 2."""
 
 
 def load_run(evaluate, run: str, device):

@@ -30,13 +30,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:  # run as a file: the project root on the path, for `import bench.*`
     sys.path.insert(0, str(ROOT))
+from bench.errors import UserError, exit_with  # noqa: E402
 from bench.paths import load_algo  # noqa: E402
 
 TASK = "RiskyChoice-v0"
-
-
-class UserError(Exception):
-    """A mistake in the input: one line on stderr, exit status 2."""
 
 
 def load_evaluate():
@@ -221,8 +218,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except UserError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    exit_with(main)

@@ -81,14 +81,11 @@ ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:  # run as a file: the project root on the path, for `import bench.*`
     sys.path.insert(0, str(ROOT))
 
+from bench.errors import UserError, exit_with  # noqa: E402
 from bench.plots.figures import make_figures, rliable_figures  # noqa: E402
 from bench.plots.runs import algo_order, load_runs, missing_report, n_order  # noqa: E402
 from bench.plots.stats import baseline_pairs, improvements_per_n, iqm_estimates, score_matrices, strategy_pairs  # noqa: E402
 from bench.plots.tables import iqm_rows, poi_rows, write_calibration_tables, write_rliable_tables, write_run_tables  # noqa: E402
-
-
-class UserError(Exception):
-    """A mistake in the input: one line on stderr, exit status 2."""
 
 
 def rliable_outputs(groups: dict, out: Path, reps: int, last_evals: int) -> list:
@@ -166,8 +163,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except UserError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    exit_with(main)

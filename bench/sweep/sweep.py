@@ -43,6 +43,7 @@ from typing import Optional
 REPO_ROOT = Path(__file__).resolve().parents[2]
 if str(REPO_ROOT) not in sys.path:  # run as a file: the project root on the path, for `import bench.*`
     sys.path.insert(0, str(REPO_ROOT))
+from bench.errors import UserError, exit_with  # noqa: E402
 
 # The paper's sweep (section 4): 8 algorithms x 3 environments x 10 seeds, 1e6 steps, 5 deterministic
 # evaluation episodes every 1000 steps; the six distributional ones at 3 resolutions each, the two
@@ -63,10 +64,6 @@ EVAL_FREQ = 1000
 EVAL_EPISODES = 5
 
 LOG_TAIL_LINES = 20  # lines of a failed run's log kept in its failed.json
-
-
-class UserError(Exception):
-    """A mistake in the flags: one line on stderr, exit status 2."""
 
 
 @dataclass(frozen=True)
@@ -657,8 +654,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except UserError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    exit_with(main)

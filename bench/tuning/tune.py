@@ -53,6 +53,7 @@ if str(ROOT) not in sys.path:  # run as a file: the project root on the path, fo
 from bench.sweep import sweep  # noqa: E402
 from bench.sweep.sweep import (INTERRUPTED, REPO_ROOT, Attempt, Run, Settings, StopSignal, UserError, lock_run,  # noqa: E402
                                plural)
+from bench.errors import exit_with  # noqa: E402
 from bench.tuning import report  # noqa: E402
 from bench.tuning.study import (SCORE_EVALS, TRIAL_SEED, folder_of, load, open_storage, quiet_optuna)  # noqa: E402
 
@@ -621,8 +622,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except UserError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    exit_with(main)
