@@ -194,7 +194,7 @@ def main(argv=None) -> int:
         runs = agents[name]
         common = sorted(set.intersection(*(set(r.steps.tolist()) for r in runs)))
         table = np.stack([r.returns[np.searchsorted(r.steps, common)] for r in runs])
-        ax.plot(common, table.mean(0), color=f"C{k}", lw=1.8, label=f"{name} ({len(runs)} seeds)")
+        ax.plot(common, table.mean(0), color=f"C{k}", lw=1.8, label=f"{name} ({len(runs)} seed{'s' * (len(runs) > 1)})")
         ax.fill_between(common, table.min(0), table.max(0), color=f"C{k}", alpha=0.15, lw=0)
     for milestone in args.milestones:
         ax.axvline(milestone, color="grey", lw=0.5, ls=":")
@@ -214,12 +214,13 @@ def main(argv=None) -> int:
             common = sorted(set.intersection(*(set(s.tolist()) for s, _ in curves)))
             mean = np.mean([vals[np.searchsorted(s, common)] for s, vals in curves], axis=0)
             ax.plot(common, smooth(mean, 5) if tag != "calibration" else mean, color=f"C{k}", lw=1.5,
-                    label=f"{name} ({len(curves)} seeds)")
+                    label=f"{name} ({len(curves)} seed{'s' * (len(curves) > 1)})")
         ax.axhline(threshold, color="grey", lw=0.8, ls="--")
         for milestone in args.milestones:
             ax.axvline(milestone, color="grey", lw=0.5, ls=":")
-        ax.set(xlabel="environment step", title=f"{label} (mean over seeds; dashed: the runaway threshold)")
+        ax.set(xlabel="environment step", title=label)
     axes[0].legend(fontsize=8)
+    fig.suptitle("HopperBulletEnv-v0, N = 7: mean over seeds; dashed, the runaway threshold", fontsize=10)
     fig.tight_layout()
     fig.savefig(args.out / "mechanisms.png", dpi=120)
     plt.close(fig)
