@@ -1,5 +1,6 @@
 """bench/experiments/horizon.py (issue 38) on fake sweep folders: the score at each milestone, read off
-runs that have grown to different lengths, the pairs, and the runaway count per milestone."""
+runs that have grown to different lengths, every run's score and wall time, the pairs, the page's rule,
+and the runaway count per milestone."""
 
 import csv
 import json
@@ -51,6 +52,10 @@ def test_milestones_and_runaways(tmp_path):
     # at 100k only sac_fqf seed 1 (10) is there: 150 - 10 = 140 > 135
     assert "| sac_qr above sac_fqf | 2 of 2 | 1/3 = 0.333 | 140.0 |" in at_100k
     assert "the gap grows: sac_qr above sac_fqf in all 2 pairs, IQM difference 140.0 (larger than 135.0 at 50k)" in at_100k
+    # eval.csv's wall time of the fake runs is the evaluation's index: 4 s at 50k, 9 s at 100k
+    runs = (out / "runs.md").read_text()
+    assert "| sac_qr seed 1 | 100000 | 100.0 (4 s) | 100.0 (9 s) | 100.0 | 100.0 (10000) |" in runs
+    assert "| sac_fqf seed 2 | 50000 | 20.0 (4 s) |  | 20.0 | 20.0 (10000) |" in runs
     mechanisms = (out / "mechanisms.md").read_text()
     assert "| sac_fqf | 1 of 2 (seeds 1) | 0 of 1 |" in mechanisms, mechanisms
     assert (out / "curves.png").stat().st_size > 0 and (out / "mechanisms.png").stat().st_size > 0

@@ -11,6 +11,8 @@ or before M (the sweeps' score at M steps), for every run that has reached M. Wr
 
 - milestones.md / .csv: per milestone and agent, every run's score (seed: score), the IQM with its
   stratified bootstrap 95% CI, and P(X > Y) with its CI for every pair of agents;
+- runs.md: per run, the steps it has reached, its score and wall time at each milestone, its final
+  and best evaluation;
 - milestones.md also holds, per milestone, the comparisons the page decided before the runs (DECIDED:
   pairs won of all pairs, the exact one-sided rank test's p, the IQM difference) and what the page's
   rule reads off them (verdict): the strategies level, the 50k gap staying, or growing;
@@ -25,6 +27,7 @@ or before M (the sweeps' score at M steps), for every run that has reached M. Wr
 """
 
 import argparse
+import csv
 import sys
 from collections import defaultdict
 from pathlib import Path
@@ -58,6 +61,12 @@ def score_at(steps: np.ndarray, returns: np.ndarray, milestone: int):
         return None
     upto = returns[steps <= milestone]
     return float(upto[-LAST_EVALS:].mean())
+
+
+def wall_times(run_dir: Path) -> dict:
+    """{step: wall time in seconds} of eval.csv (cumulative over the resumed pieces of a run)."""
+    with open(run_dir / "eval.csv") as f:
+        return {int(row["step"]): float(row["wall_time"]) for row in csv.DictReader(f)}
 
 
 def window_means(tag_values, end: int, width: int = WINDOW):
@@ -112,6 +121,20 @@ def main(argv=None) -> int:
     names = sorted(agents)
     for name in names:
         agents[name].sort(key=lambda r: r.seed)
+
+    runs_md = ["| run | steps | " + " | ".join(f"score at {m // 1000}k (wall time)" for m in args.milestones)
+               + " | final | best (its step) |", "|---|---|" + "---|" * (len(args.milestones) + 2)]
+    for name in names:
+        for r in agents[name]:
+            walls, cells = wall_times(r.path), []
+            for milestone in args.milestones:
+                score = score_at(r.steps, r.returns, milestone)
+                cells.append("" if score is None else f"{score:.1f} ({walls[milestone]:.0f} s)" if milestone in walls
+                             else f"{score:.1f}")
+            best = int(np.argmax(r.returns))
+            runs_md.append(f"| {name} seed {r.seed} | {int(r.steps.max())} | " + " | ".join(cells)
+                           + f" | {r.returns[-1]:.1f} | {r.returns[best]:.1f} ({int(r.steps[best])}) |")
+    (args.out / "runs.md").write_text("\n".join(runs_md) + "\n")
 
     lines, csv_rows = [], [["milestone", "agent", "seed", "score"]]
     gap_50k = None
