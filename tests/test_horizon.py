@@ -48,7 +48,7 @@ def test_milestones_and_runaways(tmp_path):
     # sac_qr (100, 200) above sac_fqf (10, 20): 4 of 4 pairs; of the C(4, 2) = 6 splits only the
     # observed one wins all 4; the IQM of two scores is their mean: 150 - 15
     assert "| sac_qr above sac_fqf | 4 of 4 | 1/6 = 0.167 | 135.0 |" in at_50k
-    assert "the gap stays: sac_qr above sac_fqf in all 4 pairs" in at_50k
+    assert "the 50k order, that later milestones are read against: sac_qr above sac_fqf in all 4 pairs, IQM difference 135.0" in at_50k
     # at 100k only sac_fqf seed 1 (10) is there: 150 - 10 = 140 > 135
     assert "| sac_qr above sac_fqf | 2 of 2 | 1/3 = 0.333 | 140.0 |" in at_100k
     assert "the gap grows: sac_qr above sac_fqf in all 2 pairs, IQM difference 140.0 (larger than 135.0 at 50k)" in at_100k
@@ -57,7 +57,7 @@ def test_milestones_and_runaways(tmp_path):
     assert "| sac_qr seed 1 | 100000 | 100.0 (4 s) | 100.0 (9 s) | 100.0 | 100.0 (10000) |" in runs
     assert "| sac_fqf seed 2 | 50000 | 20.0 (4 s) |  | 20.0 | 20.0 (10000) |" in runs
     mechanisms = (out / "mechanisms.md").read_text()
-    assert "| sac_fqf | 1 of 2 (seeds 1) | 0 of 1 |" in mechanisms, mechanisms
+    assert "| sac_fqf | 1 of 2 (seed 1) | 0 of 1 |" in mechanisms, mechanisms
     assert (out / "curves.png").stat().st_size > 0 and (out / "mechanisms.png").stat().st_size > 0
     assert horizon.main([str(tmp_path / "nothing"), "--out", str(out)]) == 2
 
@@ -72,3 +72,4 @@ def test_verdict():
     assert verdict(one_above, 8, 9, 500.0, 1000.0).startswith("neither")
     assert verdict(one_above, 9, 9, 500.0, 1000.0).startswith("the gap stays")
     assert verdict(one_above, 9, 9, 1500.0, 1000.0).startswith("the gap grows")
+    assert verdict(one_above, 9, 9, 1500.0, None).startswith("the 50k order")

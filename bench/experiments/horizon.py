@@ -83,12 +83,16 @@ def runs_away_before(run_scalars: dict, milestone: int) -> bool:
     return bool((not np.isnan(q) and q > RUNAWAY_Q) or (not np.isnan(bias) and bias > RUNAWAY_BIAS))
 
 
-def verdict(poi: dict, qr_fqf_won: float, pairs: int, gap: float, gap_50k: float) -> str:
+def verdict(poi: dict, qr_fqf_won: float, pairs: int, gap: float, gap_50k) -> str:
     """The page's rule, decided before the runs, at one milestone: every P(X > Y) interval between
     sac_qr, sac_iqn and sac_fqf holds 0.5 -> level; sac_qr above sac_fqf in every pair -> the gap
-    stays, or grows where its IQM difference (gap) is larger than at 50k (gap_50k); else neither."""
+    stays, or grows where its IQM difference (gap) is larger than at 50k (gap_50k; None at 50k
+    itself, the order later milestones are read against); else neither."""
     if all(low <= 0.5 <= high for _, low, high in poi.values()):
         return "level: every P(X > Y) interval between the three holds 0.5, as the paper finds"
+    if qr_fqf_won == pairs and gap_50k is None:
+        return (f"the 50k order, that later milestones are read against: sac_qr above sac_fqf in all {pairs} "
+                f"pairs, IQM difference {gap:.1f}")
     if qr_fqf_won == pairs:
         grows = gap > gap_50k
         return (f"the gap {'grows' if grows else 'stays'}: sac_qr above sac_fqf in all {pairs} pairs, "
@@ -171,12 +175,12 @@ def main(argv=None) -> int:
                              f"{iqm[x][0] - iqm[y][0]:.1f} |")
         if len(decided) == len(DECIDED):
             gap = iqm["sac_qr"][0] - iqm["sac_fqf"][0]
-            gap_50k = gap if milestone == MILESTONES[0] else gap_50k
-            if gap_50k is not None:
-                qr, iqn, fqf = (arrays[n][:, 0] for n in ("sac_qr", "sac_iqn", "sac_fqf"))
+            if milestone == MILESTONES[0] or gap_50k is not None:
+                qr, fqf = arrays["sac_qr"][:, 0], arrays["sac_fqf"][:, 0]
                 rule = verdict({pair: poi[f"{pair[0]} > {pair[1]}"] for pair in DECIDED},
                                pairs_won(qr, fqf), qr.size * fqf.size, gap, gap_50k)
                 lines += ["", f"By the page's rule: {rule}."]
+            gap_50k = gap if milestone == MILESTONES[0] else gap_50k
         lines.append("")
     (args.out / "milestones.md").write_text("\n".join(lines) + "\n")
     with open(args.out / "milestones.csv", "w") as f:
@@ -194,7 +198,8 @@ def main(argv=None) -> int:
             for tag, label in MECHANISMS:
                 if tag in values:
                     cells = [window_means(values[tag], w) for w in windows]
-                    mech.append(f"| {name} seed {run.seed} | {label} | " + " | ".join(f"{c:.3g}" for c in cells) + " |")
+                    mech.append(f"| {name} seed {run.seed} | {label} | "
+                                + " | ".join("" if np.isnan(c) else f"{c:.3g}" for c in cells) + " |")
     mech += ["", "Runs whose critic ran away in the 10k steps before each milestone (mean predicted quantile "
              f"above {RUNAWAY_Q:g} or calibration bias above +{RUNAWAY_BIAS:g}):", "",
              "| agent | " + " | ".join(f"{m // 1000}k" for m in args.milestones) + " |", "|---|" + "---|" * len(args.milestones)]
@@ -203,7 +208,7 @@ def main(argv=None) -> int:
         for milestone in args.milestones:
             reached = [(r, v) for r, v in zip(agents[name], logged[name]) if r.steps.max() >= milestone]
             away = [r.seed for r, v in reached if runs_away_before(v, milestone)]
-            cells.append(f"{len(away)} of {len(reached)}" + (f" (seeds {', '.join(map(str, away))})" if away else "")
+            cells.append(f"{len(away)} of {len(reached)}" + (f" (seed{'s' * (len(away) > 1)} {', '.join(map(str, away))})" if away else "")
                          if reached else "")
         mech.append(f"| {name} | " + " | ".join(cells) + " |")
     (args.out / "mechanisms.md").write_text("\n".join(mech) + "\n")
