@@ -24,6 +24,7 @@ or before M (the sweeps' score at M steps), for every run that has reached M. Wr
   from the lowest to the highest seed;
 - mechanisms.png: the mean predicted quantile and the calibration bias over the steps per agent (mean
   over its seeds), the runaway thresholds dashed.
+The figures draw the runs that have reached the first milestone, at each step over those that have it.
 """
 
 import argparse
@@ -98,6 +99,31 @@ def verdict(poi: dict, qr_fqf_won: float, pairs: int, gap: float, gap_50k) -> st
         return (f"the gap {'grows' if grows else 'stays'}: sac_qr above sac_fqf in all {pairs} pairs, "
                 f"IQM difference {gap:.1f} ({'larger' if grows else 'not larger'} than {gap_50k:.1f} at 50k)")
     return "neither rule holds: not level, and sac_qr not above sac_fqf in every pair"
+
+
+def per_step(curves: list):
+    """[(steps, values)] -> (steps, mean, min, max), at each step over the curves that have it."""
+    steps = np.array(sorted(set().union(*(s.tolist() for s, _ in curves))))
+    table = np.full((len(curves), len(steps)), np.nan)
+    for row, (s, v) in zip(table, curves):
+        row[np.searchsorted(steps, s)] = v
+    return steps, np.nanmean(table, 0), np.nanmin(table, 0), np.nanmax(table, 0)
+
+
+def seeds(count: int) -> str:
+    return f"{count} seed{'s' * (count > 1)}"
+
+
+def milestone_axis(ax, milestones, last: int):
+    """Steps in thousands up to the furthest step reached, the milestones dotted."""
+    from matplotlib.ticker import FuncFormatter
+
+    for milestone in milestones:
+        if milestone <= last:
+            ax.axvline(milestone, color="grey", lw=0.5, ls=":")
+    ax.set_xlim(0, last)
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
+    ax.set_xlabel("environment step")
 
 
 def fmt(estimate) -> str:
@@ -217,16 +243,18 @@ def main(argv=None) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    # the figures draw the runs that have reached the first milestone, at each step the mean over those
+    # that have reached it (the runs grow in pieces: a seed still short of a milestone is left out past its step)
+    drawn = {name: [k for k, r in enumerate(agents[name]) if r.steps.max() >= args.milestones[0]] for name in names}
     fig, ax = plt.subplots(figsize=(8, 4.5))
     for k, name in enumerate(names):
-        runs = agents[name]
-        common = sorted(set.intersection(*(set(r.steps.tolist()) for r in runs)))
-        table = np.stack([r.returns[np.searchsorted(r.steps, common)] for r in runs])
-        ax.plot(common, table.mean(0), color=f"C{k}", lw=1.8, label=f"{name} ({len(runs)} seed{'s' * (len(runs) > 1)})")
-        ax.fill_between(common, table.min(0), table.max(0), color=f"C{k}", alpha=0.15, lw=0)
-    for milestone in args.milestones:
-        ax.axvline(milestone, color="grey", lw=0.5, ls=":")
-    ax.set(xlabel="environment step", ylabel="evaluation return (5 episodes)",
+        if not drawn[name]:
+            continue
+        steps, mean, low, high = per_step([(agents[name][i].steps, agents[name][i].returns) for i in drawn[name]])
+        ax.plot(steps, mean, color=f"C{k}", lw=1.8, label=f"{name} ({seeds(len(drawn[name]))})")
+        ax.fill_between(steps, low, high, color=f"C{k}", alpha=0.15, lw=0)
+    milestone_axis(ax, args.milestones, last)
+    ax.set(ylabel="evaluation return (5 episodes)",
            title="HopperBulletEnv-v0, N = 7: mean over seeds, band from the lowest to the highest")
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -236,17 +264,15 @@ def main(argv=None) -> int:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for ax, (tag, label), threshold in zip(axes, MECHANISMS[:2], (RUNAWAY_Q, RUNAWAY_BIAS)):
         for k, name in enumerate(names):
-            curves = [v[tag] for v in logged[name] if tag in v and len(v[tag][0])]
+            curves = [logged[name][i][tag] for i in drawn[name] if tag in logged[name][i] and len(logged[name][i][tag][0])]
             if not curves:
                 continue
-            common = sorted(set.intersection(*(set(s.tolist()) for s, _ in curves)))
-            mean = np.mean([vals[np.searchsorted(s, common)] for s, vals in curves], axis=0)
-            ax.plot(common, smooth(mean, 5) if tag != "calibration" else mean, color=f"C{k}", lw=1.5,
-                    label=f"{name} ({len(curves)} seed{'s' * (len(curves) > 1)})")
+            steps, mean, _, _ = per_step(curves)
+            ax.plot(steps, smooth(mean, 5) if tag != "calibration" else mean, color=f"C{k}", lw=1.5,
+                    label=f"{name} ({seeds(len(curves))})")
         ax.axhline(threshold, color="grey", lw=0.8, ls="--")
-        for milestone in args.milestones:
-            ax.axvline(milestone, color="grey", lw=0.5, ls=":")
-        ax.set(xlabel="environment step", title=label)
+        milestone_axis(ax, args.milestones, last)
+        ax.set(title=label)
     axes[0].legend(fontsize=8)
     fig.suptitle("HopperBulletEnv-v0, N = 7: mean over seeds; dashed, the runaway threshold", fontsize=10)
     fig.tight_layout()
