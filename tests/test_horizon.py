@@ -31,7 +31,10 @@ def test_milestones_and_runaways(tmp_path):
     # seed 1 runs away between 40k and 50k (mean quantile 150 > 120), seed 2 only after 50k
     fake_run(main, "sac_fqf", 1, [10] * 10, q_means=[(45_000, 150.0), (95_000, 100.0)])
     fake_run(main, "sac_fqf", 2, [20] * 5, q_means=[(45_000, 80.0)])  # 50k steps only
-    fake_run(main, "sac_iqn", 1, [50] * 10)
+    iqn = fake_run(main, "sac_iqn", 1, [50] * 10)
+    # its calibration bias above +50 over 90k-100k: the runaway by the calibration clause
+    (iqn / "calibration.csv").write_text("step,w1,mean_error,predicted_q,return_mean,return_std,episodes\n"
+                                         "50000,5,-5,95,100,1,10\n100000,60,60,160,100,1,10\n")
     fake_run(main, "sac_iqn", 2, [50] * 10)
     fake_run(width, "sac_fqf", 1, [300] * 10)
     out = tmp_path / "out"
@@ -57,7 +60,11 @@ def test_milestones_and_runaways(tmp_path):
     assert "| sac_qr seed 1 | 100000 | 100.0 (4 s) | 100.0 (9 s) | 100.0 | 100.0 (10000) |" in runs
     assert "| sac_fqf seed 2 | 50000 | 20.0 (4 s) |  | 20.0 | 20.0 (10000) |" in runs
     mechanisms = (out / "mechanisms.md").read_text()
-    assert "| sac_fqf | 1 of 2 (seed 1) | 0 of 1 |" in mechanisms, mechanisms
+    either, by_bias = mechanisms.split("Of those")
+    assert "| sac_fqf | 1 of 2 (seed 1) | 0 of 1 |" in either, mechanisms
+    assert "| sac_iqn | 0 of 2 | 1 of 2 (seed 1) |" in either
+    # sac_fqf seed 1's runaway was its quantiles alone; sac_iqn seed 1's was its calibration
+    assert "| sac_fqf | 0 of 2 | 0 of 1 |" in by_bias and "| sac_iqn | 0 of 2 | 1 of 2 (seed 1) |" in by_bias
     assert (out / "curves.png").stat().st_size > 0 and (out / "mechanisms.png").stat().st_size > 0
     assert horizon.main([str(tmp_path / "nothing"), "--out", str(out)]) == 2
 

@@ -19,7 +19,8 @@ or before M (the sweeps' score at M steps), for every run that has reached M. Wr
 - mechanisms.md: per run and 10k window, the mean predicted quantile, the calibration bias (the
   critic's Q minus the mean of its rollouts' returns), alpha, and FQF's fractions' total variation
   from equal; and per milestone the runs whose critic has run away in the 10k steps before it (the
-  quantile-gap page's definition: mean predicted quantile above 120 or calibration bias above +50);
+  quantile-gap page's definition: mean predicted quantile above 120 or calibration bias above +50),
+  and of those the runs by the calibration clause alone;
 - curves.png: the evaluation return over the steps per agent, the mean over its seeds with the band
   from the lowest to the highest seed;
 - mechanisms.png: the mean predicted quantile and the calibration bias over the steps per agent (mean
@@ -77,11 +78,25 @@ def window_means(tag_values, end: int, width: int = WINDOW):
     return float(values[inside].mean()) if inside.any() else float("nan")
 
 
-def runs_away_before(run_scalars: dict, milestone: int) -> bool:
-    """The quantile-gap page's runaway, over the 10k steps before the milestone."""
+def runaway_clauses(run_scalars: dict, milestone: int) -> tuple:
+    """The quantile-gap page's two runaway clauses over the 10k steps before the milestone: (mean
+    predicted quantile above RUNAWAY_Q, calibration bias above RUNAWAY_BIAS)."""
     q = window_means(run_scalars.get("values/q_mean", (np.array([]), np.array([]))), milestone)
     bias = window_means(run_scalars.get("calibration", (np.array([]), np.array([]))), milestone)
-    return bool((not np.isnan(q) and q > RUNAWAY_Q) or (not np.isnan(bias) and bias > RUNAWAY_BIAS))
+    return bool(not np.isnan(q) and q > RUNAWAY_Q), bool(not np.isnan(bias) and bias > RUNAWAY_BIAS)
+
+
+def runs_away_before(run_scalars: dict, milestone: int) -> bool:
+    """The quantile-gap page's runaway, over the 10k steps before the milestone: either clause."""
+    return any(runaway_clauses(run_scalars, milestone))
+
+
+def runaway_cell(seeds_fired: list, reached: int) -> str:
+    """'2 of 3 (seeds 1, 3)', or '' for a milestone no run has reached."""
+    if not reached:
+        return ""
+    named = f" (seed{'s' * (len(seeds_fired) > 1)} {', '.join(map(str, seeds_fired))})" if seeds_fired else ""
+    return f"{len(seeds_fired)} of {reached}{named}"
 
 
 def verdict(poi: dict, qr_fqf_won: float, pairs: int, gap: float, gap_50k) -> str:
@@ -226,17 +241,24 @@ def main(argv=None) -> int:
                     cells = [window_means(values[tag], w) for w in windows]
                     mech.append(f"| {name} seed {run.seed} | {label} | "
                                 + " | ".join("" if np.isnan(c) else f"{c:.3g}" for c in cells) + " |")
-    mech += ["", "Runs whose critic ran away in the 10k steps before each milestone (mean predicted quantile "
-             f"above {RUNAWAY_Q:g} or calibration bias above +{RUNAWAY_BIAS:g}):", "",
-             "| agent | " + " | ".join(f"{m // 1000}k" for m in args.milestones) + " |", "|---|" + "---|" * len(args.milestones)]
+    # past 50k a healthy critic's quantiles pass 120 as the returns grow: beside the decided count, the
+    # runs by the calibration clause alone (its Q above the returns measured from the same states by more than 50)
+    counts = {"either": [], "bias": []}
     for name in names:
-        cells = []
+        either, bias_only = [], []
         for milestone in args.milestones:
             reached = [(r, v) for r, v in zip(agents[name], logged[name]) if r.steps.max() >= milestone]
-            away = [r.seed for r, v in reached if runs_away_before(v, milestone)]
-            cells.append(f"{len(away)} of {len(reached)}" + (f" (seed{'s' * (len(away) > 1)} {', '.join(map(str, away))})" if away else "")
-                         if reached else "")
-        mech.append(f"| {name} | " + " | ".join(cells) + " |")
+            fired = [(r.seed, runaway_clauses(v, milestone)) for r, v in reached]
+            either.append(runaway_cell([seed for seed, c in fired if any(c)], len(reached)))
+            bias_only.append(runaway_cell([seed for seed, c in fired if c[1]], len(reached)))
+        counts["either"].append(f"| {name} | " + " | ".join(either) + " |")
+        counts["bias"].append(f"| {name} | " + " | ".join(bias_only) + " |")
+    header = ["| agent | " + " | ".join(f"{m // 1000}k" for m in args.milestones) + " |",
+              "|---|" + "---|" * len(args.milestones)]
+    mech += ["", "Runs whose critic ran away in the 10k steps before each milestone (mean predicted quantile "
+             f"above {RUNAWAY_Q:g} or calibration bias above +{RUNAWAY_BIAS:g}):", ""] + header + counts["either"]
+    mech += ["", f"Of those, the runs by the calibration clause alone (calibration bias above +{RUNAWAY_BIAS:g}):",
+             ""] + header + counts["bias"]
     (args.out / "mechanisms.md").write_text("\n".join(mech) + "\n")
 
     import matplotlib
