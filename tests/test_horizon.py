@@ -30,7 +30,8 @@ def test_milestones_and_runaways(tmp_path):
     fake_run(main, "sac_qr", 2, [200] * 10)
     # seed 1 runs away between 40k and 50k (mean quantile 150 > 120), seed 2 only after 50k
     fake_run(main, "sac_fqf", 1, [10] * 10, q_means=[(45_000, 150.0), (95_000, 100.0)])
-    fake_run(main, "sac_fqf", 2, [20] * 5, q_means=[(45_000, 80.0)])  # 50k steps only
+    # 50k steps evaluated, and logged into the window it has not finished
+    fake_run(main, "sac_fqf", 2, [20] * 5, q_means=[(45_000, 80.0), (55_000, 500.0)])
     iqn = fake_run(main, "sac_iqn", 1, [50] * 10)
     # its calibration bias above +50 over 90k-100k: the runaway by the calibration clause
     (iqn / "calibration.csv").write_text("step,w1,mean_error,predicted_q,return_mean,return_std,episodes\n"
@@ -60,6 +61,8 @@ def test_milestones_and_runaways(tmp_path):
     assert "| sac_qr seed 1 | 100000 | 100.0 (4 s) | 100.0 (9 s) | 100.0 | 100.0 (10000) |" in runs
     assert "| sac_fqf seed 2 | 50000 | 20.0 (4 s) |  | 20.0 | 20.0 (10000) |" in runs
     mechanisms = (out / "mechanisms.md").read_text()
+    # its part of the 60k window is left out: a window is shown once the run has passed its end
+    assert "| sac_fqf seed 2 | mean predicted quantile |  |  |  |  | 80 |  |  |  |  |  |" in mechanisms, mechanisms
     either, by_bias = mechanisms.split("Of those")
     assert "| sac_fqf | 1 of 2 (seed 1) | 0 of 1 |" in either, mechanisms
     assert "| sac_iqn | 0 of 2 | 1 of 2 (seed 1) |" in either

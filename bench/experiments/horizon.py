@@ -238,7 +238,9 @@ def main(argv=None) -> int:
         for run, values in zip(agents[name], logged[name]):
             for tag, label in MECHANISMS:
                 if tag in values:
-                    cells = [window_means(values[tag], w) for w in windows]
+                    # a window is shown once the run's evaluations have passed its end (a run in progress
+                    # has logged part of its next window)
+                    cells = [window_means(values[tag], w) if w <= run.steps.max() else np.nan for w in windows]
                     mech.append(f"| {name} seed {run.seed} | {label} | "
                                 + " | ".join("" if np.isnan(c) else f"{c:.3g}" for c in cells) + " |")
     # past 50k a healthy critic's quantiles pass 120 as the returns grow: beside the decided count, the
