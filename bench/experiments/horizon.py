@@ -80,15 +80,10 @@ def window_means(tag_values, end: int, width: int = WINDOW):
 
 def runaway_clauses(run_scalars: dict, milestone: int) -> tuple:
     """The quantile-gap page's two runaway clauses over the 10k steps before the milestone: (mean
-    predicted quantile above RUNAWAY_Q, calibration bias above RUNAWAY_BIAS)."""
+    predicted quantile above RUNAWAY_Q, calibration bias above RUNAWAY_BIAS); its runaway is either."""
     q = window_means(run_scalars.get("values/q_mean", (np.array([]), np.array([]))), milestone)
     bias = window_means(run_scalars.get("calibration", (np.array([]), np.array([]))), milestone)
     return bool(not np.isnan(q) and q > RUNAWAY_Q), bool(not np.isnan(bias) and bias > RUNAWAY_BIAS)
-
-
-def runs_away_before(run_scalars: dict, milestone: int) -> bool:
-    """The quantile-gap page's runaway, over the 10k steps before the milestone: either clause."""
-    return any(runaway_clauses(run_scalars, milestone))
 
 
 def runaway_cell(seeds_fired: list, reached: int) -> str:
@@ -245,7 +240,7 @@ def main(argv=None) -> int:
                                 + " | ".join("" if np.isnan(c) else f"{c:.3g}" for c in cells) + " |")
     # past 50k a healthy critic's quantiles pass 120 as the returns grow: beside the decided count, the
     # runs by the calibration clause alone (its Q above the returns measured from the same states by more than 50)
-    counts = {"either": [], "bias": []}
+    either_rows, bias_rows = [], []
     for name in names:
         either, bias_only = [], []
         for milestone in args.milestones:
@@ -253,14 +248,14 @@ def main(argv=None) -> int:
             fired = [(r.seed, runaway_clauses(v, milestone)) for r, v in reached]
             either.append(runaway_cell([seed for seed, c in fired if any(c)], len(reached)))
             bias_only.append(runaway_cell([seed for seed, c in fired if c[1]], len(reached)))
-        counts["either"].append(f"| {name} | " + " | ".join(either) + " |")
-        counts["bias"].append(f"| {name} | " + " | ".join(bias_only) + " |")
+        either_rows.append(f"| {name} | " + " | ".join(either) + " |")
+        bias_rows.append(f"| {name} | " + " | ".join(bias_only) + " |")
     header = ["| agent | " + " | ".join(f"{m // 1000}k" for m in args.milestones) + " |",
               "|---|" + "---|" * len(args.milestones)]
     mech += ["", "Runs whose critic ran away in the 10k steps before each milestone (mean predicted quantile "
-             f"above {RUNAWAY_Q:g} or calibration bias above +{RUNAWAY_BIAS:g}):", ""] + header + counts["either"]
+             f"above {RUNAWAY_Q:g} or calibration bias above +{RUNAWAY_BIAS:g}):", ""] + header + either_rows
     mech += ["", f"Of those, the runs by the calibration clause alone (calibration bias above +{RUNAWAY_BIAS:g}):",
-             ""] + header + counts["bias"]
+             ""] + header + bias_rows
     (args.out / "mechanisms.md").write_text("\n".join(mech) + "\n")
 
     import matplotlib
