@@ -4,10 +4,11 @@ and the runaway count per milestone."""
 
 import csv
 import json
+import shutil
 
 import numpy as np
 
-from tests.conftest import load_bench, write_run_folder
+from tests.conftest import load_bench, read_rows, write_run_folder
 
 
 def fake_run(folder, algo, seed, returns, q_means=()):
@@ -83,3 +84,37 @@ def test_verdict():
     assert verdict(one_above, 9, 9, 500.0, 1000.0).startswith("the gap stays")
     assert verdict(one_above, 9, 9, 1500.0, 1000.0).startswith("the gap grows")
     assert verdict(one_above, 9, 9, 1500.0, None).startswith("the 50k order")
+
+
+def test_archive(tmp_path):
+    """A run archived at the last milestone reads back as the run itself: the same tables (its
+    scalars.csv in place of its TensorBoard file); a run short of it is not archived."""
+    horizon = load_bench("experiments.horizon")
+    main = tmp_path / "horizon"
+    # float32 values with many digits, the steps of two tags not the same
+    fake_run(main, "sac_qr", 1, [100.123] * 10, q_means=[(5_000, 90.123456), (45_000, 150.987654), (95_000, 1 / 3)])
+    qr2 = write_run_folder(main / "HopperBulletEnv-v0__sac_qr__N7__s2",
+                           {"algo": "sac_qr", "env": "HopperBulletEnv-v0", "seed": 2, "n_quantiles": 7},
+                           [200.0] * 10, eval_every=10_000,
+                           scalars={"values/q_mean": [(15_000, 1e-3)], "losses/alpha": [(15_000, 0.2), (25_000, 0.7)]},
+                           summary={"steps": 100_000})
+    (qr2 / "calibration.csv").write_text("step,w1,mean_error,predicted_q,return_mean,return_std,episodes\n"
+                                         "100000,60,60.5,160,100,1,10\n")
+    fake_run(main, "sac_qr", 3, [300.0] * 5)  # 50k: short of the last milestone
+    first, archive = tmp_path / "out", tmp_path / "archive"
+    argv = ["--milestones", "50000", "100000", "--reps", "50"]
+    assert horizon.main([str(main), "--out", str(first), "--archive", str(archive), *argv]) == 0
+    kept = archive / "horizon"
+    assert sorted(p.name for p in kept.iterdir()) == [f"HopperBulletEnv-v0__sac_qr__N7__s{s}" for s in (1, 2)]
+    run2 = kept / "HopperBulletEnv-v0__sac_qr__N7__s2"
+    assert sorted(p.name for p in run2.iterdir()) == ["calibration.csv", "config.json", "eval.csv", "scalars.csv",
+                                                       "summary.json"]
+    assert read_rows(run2 / "scalars.csv") == [["15000", "0.0010000000474974513", "0.20000000298023224"],
+                                               ["25000", "", "0.699999988079071"]]
+    # the archive with the short run beside it gives the tables the runs gave
+    shutil.copytree(main / "HopperBulletEnv-v0__sac_qr__N7__s3", kept / "HopperBulletEnv-v0__sac_qr__N7__s3")
+    again = tmp_path / "again"
+    assert horizon.main([str(kept), "--out", str(again), *argv]) == 0
+    for table in ("milestones.md", "milestones.csv", "runs.md", "mechanisms.md"):
+        assert (again / table).read_text() == (first / table).read_text(), table
+    assert "| sac_qr seed 2 | alpha |  | 0.2 | 0.7 |" in (again / "mechanisms.md").read_text()

@@ -26,10 +26,20 @@ or before M (the sweeps' score at M steps), for every run that has reached M. Wr
 - mechanisms.png: the mean predicted quantile and the calibration bias over the steps per agent (mean
   over its seeds), the runaway thresholds dashed.
 The figures draw the runs that have reached the first milestone, at each step over those that have it.
+
+    python bench/experiments/horizon.py runs/horizon runs/horizon_width --out docs/figures/horizon \
+        --archive docs/figures/horizon/runs
+
+--archive also keeps every run that has reached the last milestone, small enough to commit, in
+ARCHIVE/<sweep folder>/<run>/: its config.json, summary.json, run.log, eval.csv, calibration.csv
+and, for its TensorBoard file (megabytes), scalars.csv with the scalars the mechanisms read. A
+finished run needs nothing else here, so a 200k run outlives the machine that made it: copied back
+(`cp -r docs/figures/horizon/runs/* runs/`), the page is made from it as from the run itself.
 """
 
 import argparse
 import csv
+import shutil
 import sys
 from collections import defaultdict
 from pathlib import Path
@@ -48,6 +58,7 @@ WINDOW = 10_000  # the mechanisms' window
 MILESTONES = [50_000, 100_000, 150_000, 200_000]
 MECHANISMS = [("values/q_mean", "mean predicted quantile"), ("calibration", "calibration bias"),
               ("losses/alpha", "alpha"), ("values/fraction_tv_from_uniform", "FQF fractions' TV from equal")]
+ARCHIVED = ("config.json", "summary.json", "run.log", "eval.csv", "calibration.csv")  # a run's small files
 # the page's decided comparisons: the three fraction strategies in their 50k order, X above Y
 DECIDED = [("sac_qr", "sac_fqf"), ("sac_qr", "sac_iqn"), ("sac_iqn", "sac_fqf")]
 
@@ -69,6 +80,37 @@ def wall_times(run_dir: Path) -> dict:
     """{step: wall time in seconds} of eval.csv (cumulative over the resumed pieces of a run)."""
     with open(run_dir / "eval.csv") as f:
         return {int(row["step"]): float(row["wall_time"]) for row in csv.DictReader(f)}
+
+
+def read_scalars(run_dir: Path) -> dict:
+    """{tag: (steps, values)} of the run's TensorBoard file, or of the scalars.csv an archived run keeps
+    in its place; the calibration bias from calibration.csv."""
+    out = scalars(run_dir)
+    archived = run_dir / "scalars.csv"
+    if archived.exists():
+        with open(archived) as f:
+            rows = list(csv.DictReader(f))
+        for tag in rows[0].keys() - {"step"} if rows else ():
+            logged = [(int(row["step"]), float(row[tag])) for row in rows if row[tag] != ""]
+            out.setdefault(tag, (np.array([s for s, _ in logged]), np.array([v for _, v in logged])))
+    return out
+
+
+def archive_run(run_dir: Path, logged: dict, into: Path):
+    """The run's small files and its mechanisms' scalars (scalars.csv, a column per tag, as logged) in
+    into/<run>: the float32 TensorBoard values written in full, so that they read back the same."""
+    into = into / run_dir.name
+    into.mkdir(parents=True, exist_ok=True)
+    for name in ARCHIVED:
+        if (run_dir / name).exists():
+            shutil.copy2(run_dir / name, into / name)
+    tags = [tag for tag, _ in MECHANISMS if tag in logged and tag != "calibration"]
+    columns = [dict(zip(*map(np.ndarray.tolist, logged[tag]))) for tag in tags]
+    with open(into / "scalars.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["step", *tags])
+        for step in sorted(set().union(*columns)):
+            writer.writerow([step, *(repr(column[step]) if step in column else "" for column in columns)])
 
 
 def window_means(tag_values, end: int, width: int = WINDOW):
@@ -146,6 +188,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--milestones", type=int, nargs="+", default=MILESTONES)
     p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples (default: 2000, as --plot)")
+    p.add_argument("--archive", type=Path, help="keep every run that has reached the last milestone here "
+                   "(its small files and scalars.csv), one folder per sweep folder")
     args = p.parse_args(argv)
     for folder in args.dirs:
         if not folder.is_dir():
@@ -153,11 +197,12 @@ def main(argv=None) -> int:
             return 2
     args.out.mkdir(parents=True, exist_ok=True)
 
-    agents = defaultdict(list)  # name -> [RunResult], by seed
+    agents, folders = defaultdict(list), {}  # name -> [RunResult], by seed; name -> its sweep folder
     for folder in args.dirs:
         for run in load_runs(folder):
             if len(run.steps):
                 agents[agent_name(run.algo, folder, args.dirs[0])].append(run)
+                folders[agent_name(run.algo, folder, args.dirs[0])] = folder
     names = sorted(agents)
     for name in names:
         agents[name].sort(key=lambda r: r.seed)
@@ -223,7 +268,13 @@ def main(argv=None) -> int:
         f.write("\n".join(",".join(map(str, row)) for row in csv_rows) + "\n")
     print("\n".join(lines))
 
-    logged = {name: [scalars(r.path) for r in agents[name]] for name in names}
+    logged = {name: [read_scalars(r.path) for r in agents[name]] for name in names}
+    if args.archive:
+        kept = [(name, r, v) for name in names for r, v in zip(agents[name], logged[name])
+                if r.steps.max() >= args.milestones[-1]]
+        for name, r, v in kept:
+            archive_run(r.path, v, args.archive / folders[name].name)
+        print(f"archived {len(kept)} run(s) at {args.milestones[-1]} steps into {args.archive}")
     last = max((int(r.steps.max()) for name in names for r in agents[name]), default=0)
     windows = list(range(WINDOW, last + 1, WINDOW))
     mech = [f"Per run, the mean over each {WINDOW // 1000}k window ending at the step named:", "",
