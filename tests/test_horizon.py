@@ -107,8 +107,9 @@ def test_archive(tmp_path):
     kept = archive / "horizon"
     assert sorted(p.name for p in kept.iterdir()) == [f"HopperBulletEnv-v0__sac_qr__N7__s{s}" for s in (1, 2)]
     run2 = kept / "HopperBulletEnv-v0__sac_qr__N7__s2"
-    assert sorted(p.name for p in run2.iterdir()) == ["calibration.csv", "config.json", "eval.csv", "scalars.csv",
-                                                       "summary.json"]
+    assert sorted(p.name for p in run2.iterdir()) == ["calibration.csv", "config.json", "eval.csv", "machine.txt",
+                                                       "scalars.csv", "summary.json"]
+    assert "CPU capability" in (run2 / "machine.txt").read_text()
     assert read_rows(run2 / "scalars.csv") == [["15000", "0.0010000000474974513", "0.20000000298023224"],
                                                ["25000", "", "0.699999988079071"]]
     # the archive with the short run beside it gives the tables the runs gave

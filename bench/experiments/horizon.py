@@ -32,6 +32,7 @@ The figures draw the runs that have reached the first milestone, at each step ov
 
 --archive also keeps every run that has reached the last milestone, small enough to commit, in
 ARCHIVE/<sweep folder>/<run>/: its config.json, summary.json, run.log, eval.csv, calibration.csv
+machine.txt (the CPU that archived it: the same seed gives another run on another kind of CPU)
 and, for its TensorBoard file (megabytes), scalars.csv with the scalars the mechanisms read. A
 finished run needs nothing else here, so a 200k run outlives the machine that made it: copied back
 (`cp -r docs/figures/horizon/runs/* runs/`), the page is made from it as from the run itself.
@@ -58,7 +59,7 @@ WINDOW = 10_000  # the mechanisms' window
 MILESTONES = [50_000, 100_000, 150_000, 200_000]
 MECHANISMS = [("values/q_mean", "mean predicted quantile"), ("calibration", "calibration bias"),
               ("losses/alpha", "alpha"), ("values/fraction_tv_from_uniform", "FQF fractions' TV from equal")]
-ARCHIVED = ("config.json", "summary.json", "run.log", "eval.csv", "calibration.csv")  # a run's small files
+ARCHIVED = ("config.json", "summary.json", "run.log", "eval.csv", "calibration.csv", "machine.txt")  # small files
 # the page's decided comparisons: the three fraction strategies in their 50k order, X above Y
 DECIDED = [("sac_qr", "sac_fqf"), ("sac_qr", "sac_iqn"), ("sac_iqn", "sac_fqf")]
 
@@ -96,14 +97,33 @@ def read_scalars(run_dir: Path) -> dict:
     return out
 
 
+def machine() -> str:
+    """The CPU, torch and the vector instructions its kernels use: the same code and seed give the same
+    run on the same of these (AVX2 and AVX-512 kernels round differently, and a run diverges)."""
+    import platform
+
+    import torch
+
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    return f"{cpu}, torch {torch.__version__}, CPU capability {torch.backends.cpu.get_cpu_capability()}"
+
+
 def archive_run(run_dir: Path, logged: dict, into: Path):
     """The run's small files and its mechanisms' scalars (scalars.csv, a column per tag, as logged) in
-    into/<run>: the float32 TensorBoard values written in full, so that they read back the same."""
+    into/<run>: the float32 TensorBoard values written in full, so that they read back the same; and
+    machine.txt, the machine archiving it, where the run has none yet (runs/ is this machine's)."""
     into = into / run_dir.name
     into.mkdir(parents=True, exist_ok=True)
     for name in ARCHIVED:
         if (run_dir / name).exists():
             shutil.copy2(run_dir / name, into / name)
+    if not (into / "machine.txt").exists():
+        (into / "machine.txt").write_text(f"archived on: {machine()}\n")
     tags = [tag for tag, _ in MECHANISMS if tag in logged and tag != "calibration"]
     columns = [dict(zip(*map(np.ndarray.tolist, logged[tag]))) for tag in tags]
     with open(into / "scalars.csv", "w", newline="") as f:
