@@ -40,7 +40,8 @@ def test_milestones_and_runaways(tmp_path):
     fake_run(main, "sac_iqn", 2, [50] * 10)
     fake_run(width, "sac_fqf", 1, [300] * 10)
     out = tmp_path / "out"
-    assert horizon.main([str(main), str(width), "--out", str(out), "--milestones", "50000", "100000", "--reps", "50"]) == 0
+    assert horizon.main([str(main), str(width), "--out", str(out), "--milestones", "50000", "100000", "--reps", "50",
+                         "--runs", "2"]) == 0
     with open(out / "milestones.csv") as f:
         rows = [(r["milestone"], r["agent"], r["seed"], r["score"]) for r in csv.DictReader(f)]
     assert ("50000", "sac_fqf", "2", "20.0000") in rows and ("100000", "sac_fqf", "2", "20.0000") not in rows
@@ -54,9 +55,10 @@ def test_milestones_and_runaways(tmp_path):
     # observed one wins all 4; the IQM of two scores is their mean: 150 - 15
     assert "| sac_qr above sac_fqf | 4 of 4 | 1/6 = 0.167 | 135.0 |" in at_50k
     assert "the 50k order, that later milestones are read against: sac_qr above sac_fqf in all 4 pairs, IQM difference 135.0" in at_50k
-    # at 100k only sac_fqf seed 1 (10) is there: 150 - 10 = 140 > 135
+    # at 100k only sac_fqf seed 1 (10) is there: the pairs are counted, the rule not read
     assert "| sac_qr above sac_fqf | 2 of 2 | 1/3 = 0.333 | 140.0 |" in at_100k
-    assert "the gap grows: sac_qr above sac_fqf in all 2 pairs, IQM difference 140.0 (larger than 135.0 at 50k)" in at_100k
+    assert "By the page's rule: not read yet, the set incomplete at this milestone (sac_fqf 1 of 2 runs)." in at_100k
+    assert "the gap grows" not in at_100k
     # eval.csv's wall time of the fake runs is the evaluation's index: 4 s at 50k, 9 s at 100k
     runs = (out / "runs.md").read_text()
     assert "| sac_qr seed 1 | 100000 | 100.0 (4 s) | 100.0 (9 s) | 100.0 | 100.0 (10000) |" in runs

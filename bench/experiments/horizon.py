@@ -15,7 +15,8 @@ or before M (the sweeps' score at M steps), for every run that has reached M. Wr
   and best evaluation;
 - milestones.md also holds, per milestone, the comparisons the page decided before the runs (DECIDED:
   pairs won of all pairs, the exact one-sided rank test's p, the IQM difference) and what the page's
-  rule reads off them (verdict): the strategies level, the 50k gap staying, or growing;
+  rule reads off them (verdict): the strategies level, the 50k gap staying, or growing; read only where
+  each of the three has all its runs (--runs) at the milestone;
 - mechanisms.md: per run and 10k window, the mean predicted quantile, the calibration bias (the
   critic's Q minus the mean of its rollouts' returns), alpha, and FQF's fractions' total variation
   from equal; and per milestone the runs whose critic has run away in the 10k steps before it (the
@@ -62,6 +63,7 @@ MECHANISMS = [("values/q_mean", "mean predicted quantile"), ("calibration", "cal
 ARCHIVED = ("config.json", "summary.json", "run.log", "eval.csv", "calibration.csv", "machine.txt")  # small files
 # the page's decided comparisons: the three fraction strategies in their 50k order, X above Y
 DECIDED = [("sac_qr", "sac_fqf"), ("sac_qr", "sac_iqn"), ("sac_iqn", "sac_fqf")]
+DECIDED_AGENTS = ("sac_qr", "sac_iqn", "sac_fqf")
 
 
 def agent_name(algo: str, folder: Path, first: Path) -> str:
@@ -208,6 +210,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--milestones", type=int, nargs="+", default=MILESTONES)
     p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples (default: 2000, as --plot)")
+    p.add_argument("--runs", type=int, default=3, help="the runs of each of the three the rule reads at a "
+                   "milestone (default: 3, seeds 1-3); with fewer there it is not read")
     p.add_argument("--archive", type=Path, help="keep every run that has reached the last milestone here "
                    "(its small files and scalars.csv), one folder per sweep folder")
     args = p.parse_args(argv)
@@ -274,7 +278,11 @@ def main(argv=None) -> int:
                 lines.append(f"| {x} above {y} | {pairs_won(arrays[x][:, 0], arrays[y][:, 0]):g} of "
                              f"{arrays[x].size * arrays[y].size} | {count}/{total} = {count / total:.3f} | "
                              f"{iqm[x][0] - iqm[y][0]:.1f} |")
-        if len(decided) == len(DECIDED):
+        short = [f"{name} {len(scores[name])} of {args.runs}" for name in DECIDED_AGENTS
+                 if name in scores and len(scores[name]) < args.runs]
+        if len(decided) == len(DECIDED) and short:
+            lines += ["", f"By the page's rule: not read yet, the set incomplete at this milestone ({', '.join(short)} runs)."]
+        elif len(decided) == len(DECIDED):
             gap = iqm["sac_qr"][0] - iqm["sac_fqf"][0]
             if milestone == MILESTONES[0] or gap_50k is not None:
                 qr, fqf = arrays["sac_qr"][:, 0], arrays["sac_fqf"][:, 0]
