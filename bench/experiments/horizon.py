@@ -29,14 +29,14 @@ or before M (the sweeps' score at M steps), for every run that has reached M. Wr
 The figures draw the runs that have reached the first milestone, at each step over those that have it.
 
     python bench/experiments/horizon.py runs/horizon runs/horizon_width --out docs/figures/horizon \
-        --archive docs/figures/horizon/runs
+        --archive docs/figures/horizon/archive
 
 --archive also keeps every run that has reached the last milestone, small enough to commit, in
 ARCHIVE/<sweep folder>/<run>/: its config.json, summary.json, run.log, eval.csv, calibration.csv
 machine.txt (the CPU that archived it: the same seed gives another run on another kind of CPU)
 and, for its TensorBoard file (megabytes), scalars.csv with the scalars the mechanisms read. A
 finished run needs nothing else here, so a 200k run outlives the machine that made it: copied back
-(`cp -r docs/figures/horizon/runs/* runs/`), the page is made from it as from the run itself.
+(`cp -r docs/figures/horizon/archive/* runs/`), the page is made from it as from the run itself.
 """
 
 import argparse
