@@ -32,11 +32,12 @@ The figures draw the runs that have reached the first milestone, at each step ov
         --archive docs/figures/horizon/archive
 
 --archive also keeps every run that has reached the last milestone, small enough to commit, in
-ARCHIVE/<sweep folder>/<run>/: its config.json, summary.json, run.log, eval.csv, calibration.csv
-machine.txt (the CPU that archived it: the same seed gives another run on another kind of CPU)
-and, for its TensorBoard file (megabytes), scalars.csv with the scalars the mechanisms read. A
-finished run needs nothing else here, so a 200k run outlives the machine that made it: copied back
-(`cp -r docs/figures/horizon/archive/* runs/`), the page is made from it as from the run itself.
+ARCHIVE/<sweep folder>/<run>/ (not under a folder named runs/: git ignores those): its config.json,
+summary.json, run.log, eval.csv and calibration.csv, machine.txt (the CPU that archived it: the same
+seed gives another run on another kind of CPU) and, for its TensorBoard file (megabytes), scalars.csv
+with the scalars the mechanisms read. A finished run needs nothing else here, so a 200k run outlives
+the machine that made it: copied back (`cp -r docs/figures/horizon/archive/* runs/`), the page is made
+from it as from the run itself.
 """
 
 import argparse
@@ -210,8 +211,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--milestones", type=int, nargs="+", default=MILESTONES)
     p.add_argument("--reps", type=int, default=2000, help="bootstrap resamples (default: 2000, as --plot)")
-    p.add_argument("--runs", type=int, default=3, help="the runs of each of the three the rule reads at a "
-                   "milestone (default: 3, seeds 1-3); with fewer there it is not read")
+    p.add_argument("--runs", type=int, default=3, help="the runs sac_qr, sac_iqn and sac_fqf each need at a "
+                   "milestone for the page's rule to be read there (default: 3, seeds 1-3)")
     p.add_argument("--archive", type=Path, help="keep every run that has reached the last milestone here "
                    "(its small files and scalars.csv), one folder per sweep folder")
     args = p.parse_args(argv)
