@@ -101,8 +101,8 @@ def read_scalars(run_dir: Path) -> dict:
 
 
 def machine() -> str:
-    """The CPU, torch and the vector instructions its kernels use: the same code and seed give the same
-    run on the same of these (AVX2 and AVX-512 kernels round differently, and a run diverges)."""
+    """The CPU, torch and the vector instructions its kernels use: on another CPU the same code and seed
+    can give another run (this project's AVX-512 machine and its AVX2 ones do: docs/results/horizon.md)."""
     import platform
 
     import torch
