@@ -93,8 +93,9 @@ def read_scalars(run_dir: Path) -> dict:
     archived = run_dir / "scalars.csv"
     if archived.exists():
         with open(archived) as f:
-            rows = list(csv.DictReader(f))
-        for tag in rows[0].keys() - {"step"} if rows else ():
+            reader = csv.DictReader(f)
+            rows = list(reader)
+        for tag in reader.fieldnames[1:]:  # step, then a column per tag
             logged = [(int(row["step"]), float(row[tag])) for row in rows if row[tag] != ""]
             out.setdefault(tag, (np.array([s for s, _ in logged]), np.array([v for _, v in logged])))
     return out
@@ -226,8 +227,9 @@ def main(argv=None) -> int:
     for folder in args.dirs:
         for run in load_runs(folder):
             if len(run.steps):
-                agents[agent_name(run.algo, folder, args.dirs[0])].append(run)
-                folders[agent_name(run.algo, folder, args.dirs[0])] = folder
+                name = agent_name(run.algo, folder, args.dirs[0])
+                agents[name].append(run)
+                folders[name] = folder
     names = sorted(agents)
     for name in names:
         agents[name].sort(key=lambda r: r.seed)
