@@ -1,14 +1,18 @@
-"""A tiny environment whose reward turns NaN: `--env tests.nan_env:NanReward-v0`.
+"""Tiny environments that turn NaN: `--env tests.nan_env:NanReward-v0` (or NanObservation-v0).
 
-Importing this module registers NanReward-v0 (gymnasium's `module:EnvId` syntax imports it first).
-Each instance gives finite rewards for its first NAN_AFTER steps (counted over all its episodes)
-and NaN afterwards, so a training run must stop with a non-finite loss soon after that step.
+Importing this module registers both (gymnasium's `module:EnvId` syntax imports it first).
+NanReward-v0: each instance gives finite rewards for its first NAN_AFTER steps (counted over all its
+episodes) and NaN afterwards, so a training run must stop with a non-finite loss soon after that step.
+NanObservation-v0: the observation of an instance's NAN_OBSERVATION_AT-th step is NaN (only that
+one), so the action after it is NaN while every loss is still finite; it asserts on a non-finite
+action, as pybullet's tasks do.
 """
 
 import gymnasium as gym
 import numpy as np
 
 NAN_AFTER = 120
+NAN_OBSERVATION_AT = 60
 EPISODE_STEPS = 25
 
 
@@ -38,5 +42,17 @@ class NanRewardEnv(gym.Env):
         return self._obs(), reward, False, False, {}
 
 
-if "NanReward-v0" not in gym.registry:
-    gym.register(id="NanReward-v0", entry_point="tests.nan_env:NanRewardEnv", max_episode_steps=EPISODE_STEPS)
+class NanObservationEnv(NanRewardEnv):
+    """NanRewardEnv's point, whose observation at step NAN_OBSERVATION_AT is NaN."""
+
+    def step(self, action):
+        assert np.isfinite(action).all(), "the environment was given a non-finite action"
+        obs, reward, terminated, truncated, info = super().step(action)
+        if self.total_steps == NAN_OBSERVATION_AT:
+            obs = np.full_like(obs, np.nan)
+        return obs, reward, terminated, truncated, info
+
+
+for name in ("NanReward", "NanObservation"):
+    if f"{name}-v0" not in gym.registry:
+        gym.register(id=f"{name}-v0", entry_point=f"tests.nan_env:{name}Env", max_episode_steps=EPISODE_STEPS)

@@ -1,6 +1,7 @@
 """Bad input and a non-finite loss, per script: a mistake in a method flag is one `error:` line and
 exit status 2 from the command line, with no run folder; every method flag's own check; a run whose
-losses turn NaN stops at that step, keeping what it wrote.
+losses turn NaN stops at that step, keeping what it wrote; a NaN action stops the run before the
+environment sees it.
 
 The flags every script shares (utils.run.RunArgs), the tasks make_env refuses, the output folder and
 main()'s exit statuses are the machinery's: tests/test_run.py tests them once.
@@ -115,6 +116,18 @@ def test_non_finite_loss_stops_the_run(algo, tiny_args, tmp_path, read_eval_csv)
     assert [int(row[0]) for row in rows] == list(range(eval_freq, step, eval_freq))  # the evaluations before it
     assert (run_dir / "model.pt").is_file()  # saved at those evaluations
     assert not (run_dir / "summary.json").exists()
+
+
+def test_non_finite_action_stops_the_run_before_the_environment_sees_it(algo, tiny_args, tmp_path):
+    """A NaN action while every loss is finite (here the actor's, after a NaN observation) stops the
+    run at its step; NanObservation-v0 asserts on it as pybullet does, a traceback without the check.
+    After a non-finite loss the run names the loss (test_non_finite_loss_stops_the_run)."""
+    at = nan_env.NAN_OBSERVATION_AT
+    with pytest.raises(FloatingPointError, match=rf"^non-finite action at step {at + 1}$"):
+        # the first update would come after the action at step at + 1: no loss has seen the NaN
+        train_in_process(algo, dict(tiny_args, env="tests.nan_env:NanObservation-v0", total_timesteps=2 * at,
+                                    learning_starts=at, eval_freq=2 * at, output_dir=str(tmp_path), run_name="nan"))
+    assert not (tmp_path / "nan" / "summary.json").exists()
 
 
 def test_non_finite_loss_is_exit_status_1(run_script, assert_error_exit, tmp_path):

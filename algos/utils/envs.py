@@ -43,8 +43,15 @@ def make_env(env_id: str, render_mode: Optional[str] = None, **noise) -> gym.Env
     return gym.wrappers.RecordEpisodeStatistics(make_stochastic(env, **noise))
 
 
+class NonFiniteAction(FloatingPointError):
+    """An action with NaN or inf, stopped before the environment sees it: pybullet's tasks assert on
+    it (a traceback), others go on from NaN states. The run names its cause (utils.run.Run)."""
+
+
 def to_env_action(action: np.ndarray, space: gym.spaces.Box) -> np.ndarray:
     """Map a normalised action in [-1, 1]^A to the environment's box."""
+    if not np.isfinite(action).all():
+        raise NonFiniteAction("non-finite action")
     return space.low + (action + 1.0) * 0.5 * (space.high - space.low)
 
 

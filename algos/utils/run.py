@@ -40,7 +40,7 @@ from utils import checks
 from utils.checkpoint import (load_checkpoint, saved, open_resumed_csv, rng_state, save_atomic, set_capturable,
                               set_rng_state)
 from utils.checks import UserError
-from utils.envs import check_renders, evaluate, make_env
+from utils.envs import NonFiniteAction, check_renders, evaluate, make_env
 from utils.naming import run_name
 from utils.risk import check_risk, risk_parameter
 from utils.tracking import start_tracking, track_new_videos
@@ -270,6 +270,7 @@ class Run:
         # purge_step hides TensorBoard events a killed run wrote after its checkpoint
         if self.start_step:
             after_event_files(self.dir)
+        self.step = self.start_step  # the last step done
         self.writer = SummaryWriter(self.dir, purge_step=self.start_step + 1 if self.start_step else None)
         self.eval_file, self.eval_csv, kept_rows = open_resumed_csv(
             os.path.join(self.dir, "eval.csv"), ["step", "mean_return", "std_return", "wall_time"], self.start_step)
@@ -342,12 +343,13 @@ class Run:
         if step % args.checkpoint_freq == 0 and step < args.total_timesteps:
             self.nonfinite.check()  # a non-finite update must not reach model.pt or the checkpoint
             self.save_checkpoint(step)
+        self.step = step
         self.bar.update(1)
 
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc):
+    def __exit__(self, exc_type, exc, traceback):
         self.bar.close()
         self.writer.close()
         self.eval_file.close()
@@ -359,6 +361,9 @@ class Run:
             if self.args.capture_video:
                 track_new_videos(self.tracker, os.path.join(self.dir, "videos"), self.tracked_videos)
             self.tracker.finish()
+        if isinstance(exc, NonFiniteAction):
+            self.nonfinite.check()  # an update that was not finite made the action so: name that step
+            raise FloatingPointError(f"non-finite action at step {self.step + 1}") from None
         return False
 
     def finish(self) -> dict:
