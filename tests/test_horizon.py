@@ -55,6 +55,10 @@ def test_milestones_and_runaways(tmp_path):
     # observed one wins all 4; the IQM of two scores is their mean: 150 - 15
     assert "| sac_qr above sac_fqf | 4 of 4 | 1/6 = 0.167 | 135.0 |" in at_50k
     assert "the 50k order, that later milestones are read against: sac_qr above sac_fqf in all 4 pairs, IQM difference 135.0" in at_50k
+    # the width variant's pairs beside them: 300 above (10, 20), (100, 200) and (50, 50), 1 of C(3, 1) splits
+    assert "| sac_fqf [horizon_width] above sac_fqf | 2 of 2 | 1/3 = 0.333 | 285.0 |" in at_50k
+    assert "| sac_fqf [horizon_width] above sac_qr | 2 of 2 | 1/3 = 0.333 | 150.0 |" in at_50k
+    assert "| sac_fqf [horizon_width] above sac_iqn | 2 of 2 | 1/3 = 0.333 | 250.0 |" in at_50k
     # at 100k only sac_fqf seed 1 (10) is there: the pairs are counted, the rule not read
     assert "| sac_qr above sac_fqf | 2 of 2 | 1/3 = 0.333 | 140.0 |" in at_100k
     assert "By the page's rule: not read yet, the set incomplete at this milestone (sac_fqf 1 of 2 runs)." in at_100k

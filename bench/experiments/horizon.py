@@ -14,9 +14,10 @@ or before M (the sweeps' score at M steps), for every run that has reached M. Wr
 - runs.md: per run, the steps it has reached, its score and wall time at each milestone, its final
   and best evaluation;
 - milestones.md also holds, per milestone, the comparisons the page decided before the runs (DECIDED:
-  pairs won of all pairs, the exact one-sided rank test's p, the IQM difference) and what the page's
-  rule reads off them (verdict): the strategies level, the 50k gap staying, or growing; read only where
-  each of the three has all its runs (--runs) at the milestone;
+  pairs won of all pairs, the exact one-sided rank test's p, the IQM difference; the width variant's
+  against the three beside them, DECIDED_WIDTH) and what the page's rule reads off them (verdict):
+  the strategies level, the 50k gap staying, or growing; read only where each of the three has all
+  its runs (--runs) at the milestone;
 - mechanisms.md: per run and 10k window, the mean predicted quantile, the calibration bias (the
   critic's Q minus the mean of its rollouts' returns), alpha, and FQF's fractions' total variation
   from equal; and per milestone the runs whose critic has run away in the 10k steps before it (the
@@ -64,6 +65,10 @@ MECHANISMS = [("values/q_mean", "mean predicted quantile"), ("calibration", "cal
 ARCHIVED = ("config.json", "summary.json", "run.log", "eval.csv", "calibration.csv", "machine.txt")  # small files
 # the page's decided comparisons: the three fraction strategies in their 50k order, X above Y
 DECIDED = [("sac_qr", "sac_fqf"), ("sac_qr", "sac_iqn"), ("sac_iqn", "sac_fqf")]
+# the width variant (sac_fqf --target-atom-weights width, its own folder) against the three: decided with
+# its seed 1 read; counted beside the three, outside the rule
+WIDTH = "sac_fqf [horizon_width]"
+DECIDED_WIDTH = [(WIDTH, "sac_fqf"), (WIDTH, "sac_qr"), (WIDTH, "sac_iqn")]
 DECIDED_AGENTS = ("sac_qr", "sac_iqn", "sac_fqf")
 
 
@@ -272,7 +277,7 @@ def main(argv=None) -> int:
             lines += ["", "| P(X > Y) [95% CI] | " + " | ".join(scores) + " |", "|---|" + "---|" * len(scores)]
             lines += [f"| {x} | " + " | ".join("" if x == y else fmt(poi[f"{x} > {y}"]) for y in scores) + " |"
                       for x in scores]
-        decided = [(x, y) for x, y in DECIDED if x in arrays and y in arrays]
+        decided = [(x, y) for x, y in DECIDED + DECIDED_WIDTH if x in arrays and y in arrays]
         if decided:
             lines += ["", "Decided comparisons (X above Y):", "",
                       "| X above Y | pairs won | one-sided rank p | IQM difference |", "|---|---|---|---|"]
@@ -283,9 +288,10 @@ def main(argv=None) -> int:
                              f"{iqm[x][0] - iqm[y][0]:.1f} |")
         short = [f"{name} {len(scores[name])} of {args.runs}" for name in DECIDED_AGENTS
                  if name in scores and len(scores[name]) < args.runs]
-        if len(decided) == len(DECIDED) and short:
+        three = all(pair in decided for pair in DECIDED)
+        if three and short:
             lines += ["", f"By the page's rule: not read yet, the set incomplete at this milestone ({', '.join(short)} runs)."]
-        elif len(decided) == len(DECIDED):
+        elif three:
             gap = iqm["sac_qr"][0] - iqm["sac_fqf"][0]
             if milestone == MILESTONES[0] or gap_50k is not None:
                 qr, fqf = arrays["sac_qr"][:, 0], arrays["sac_fqf"][:, 0]
