@@ -16,9 +16,12 @@ Choices the paper leaves open, and ours (one line of why each):
   (online) FPN proposes for (s', a'), those of the state-action its atoms describe; `shared`, FQF's
   Algorithm 1: at the online critic's own tau_hat of (s, a), both target critics read at critic c's
   fractions and the lower Q of the two there supplying c's atoms (clipped double-Q, per critic).
-- Target atoms: the N target quantiles, equally weighted (as FQF and the paper); unequal fractions
-  then make a biased target, so `--target-atom-weights width` weights atom j by its step's width
-  tau'_{j+1} - tau'_j: the target critic's staircase (docs/results/fraction-sampling.md).
+- Target atoms: `--target-atom-weights width` (default) weights atom j by its step's width
+  tau'_{j+1} - tau'_j, the target critic's staircase; `equal` (1/N each) is FQF's paper's and this
+  paper's. Equal weights over unequal fractions make a biased target (the average that is unbiased
+  for IQN's uniform samples is not for FQF's proposals: bench/experiments/target_weights.py), and the
+  SAC with FQF fractions that people use (DSAC's public code, `next_presum_tau`) weights by width, as
+  a disabled branch of FQF's own code would. Evidence: docs/results/horizon.md (SAC, Hopper).
 - Critic loss: each critic's quantile Huber loss at its own tau_hat (detached: the FPN learns from
   the W1 gradient alone), summed over the critics (as SB3 sums the two MSE losses).
 - FPN loss: sum_i dW1/dtau_i * tau_i over the inner fractions (F^-1 detached) minus 0.05 times the
@@ -31,7 +34,8 @@ Choices the paper leaves open, and ours (one line of why each):
 - Quantile network (IQN's): psi(s, a) = tanh(L2(tanh(L1([s, a])))), L2 of width E = 256 (the
   paper's 3136 is the Atari conv-feature size), phi(tau) = ReLU(W cos(pi i tau) + b), i < 64,
   merged by a Hadamard product right before the last layer (E -> 1): only the embedding and that
-  layer run per fraction, four times per update (target, loss, inner fractions, actor): FQF's cost.
+  layer run per fraction, in four forward passes an update (target, loss, inner fractions, actor),
+  about five passes' cost with the loss's weight gradient (docs/speed.md): FQF's cost.
   `--merge-hidden-dim H`: IQN's own order, a ReLU layer of H units between merge and output.
 - Hidden width 256 (the paper's 265: a typo); one learning rate (paper: 5e-4) for critic, actor and
   entropy coefficient, as SB3; updates every step, polyak 0.005, log std in [-20, 2]: SB3's SAC;
@@ -99,10 +103,9 @@ class Args(RunArgs):
     target_fractions: Literal["next", "shared"] = "next"
     """where each target critic is read: next (at the fractions its FPN proposes for (s', a')) or shared (at
     the online critic's own tau_hat of (s, a), FQF's Algorithm 1)"""
-    target_atom_weights: Literal["equal", "width"] = "equal"
-    """weight of each target atom in the loss: equal (1/N, the published FQF) or width (its step's width
-    tau'_{j+1} - tau'_j, the target critic's staircase: under SAC on Hopper it kept the critic from running away
-    and scored above equal, 5 seeds)"""
+    target_atom_weights: Literal["equal", "width"] = "width"
+    """weight of each target atom in the loss: width (its step's width tau'_{j+1} - tau'_j, the target critic's
+    staircase: an unbiased target mean) or equal (1/N, the published FQF; under SAC on Hopper its critic ran away)"""
     alpha: float = 0.2
     """entropy coefficient (its start value when autotuned)"""
     autotune: bool = True

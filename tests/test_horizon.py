@@ -7,6 +7,7 @@ import json
 import shutil
 
 import numpy as np
+import pytest
 
 from tests.conftest import load_bench, read_rows, write_run_folder
 
@@ -54,7 +55,8 @@ def test_milestones_and_runaways(tmp_path):
     # sac_qr (100, 200) above sac_fqf (10, 20): 4 of 4 pairs; of the C(4, 2) = 6 splits only the
     # observed one wins all 4; the IQM of two scores is their mean: 150 - 15
     assert "| sac_qr above sac_fqf | 4 of 4 | 1/6 = 0.167 | 135.0 |" in at_50k
-    assert "the 50k order, that later milestones are read against: sac_qr above sac_fqf in all 4 pairs, IQM difference 135.0" in at_50k
+    assert "the 50k order, that later milestones are read against: sac_qr above sac_fqf in all 4 pairs, mean difference 135.0" in at_50k
+    assert "| agent | runs | scores (seed: score) | mean [95% CI] |" in at_50k  # 2 runs: rliable's IQM trims none
     # the width variant's pairs beside them: 300 above (10, 20), (100, 200) and (50, 50), 1 of C(3, 1) splits
     assert "| sac_fqf [horizon_width] above sac_fqf | 2 of 2 | 1/3 = 0.333 | 285.0 |" in at_50k
     assert "| sac_fqf [horizon_width] above sac_qr | 2 of 2 | 1/3 = 0.333 | 150.0 |" in at_50k
@@ -125,3 +127,15 @@ def test_archive(tmp_path):
     for table in ("milestones.md", "milestones.csv", "runs.md", "mechanisms.md"):
         assert (again / table).read_text() == (first / table).read_text(), table
     assert "| sac_qr seed 2 | alpha |  | 0.2 | 0.7 |" in (again / "mechanisms.md").read_text()
+
+
+def test_an_iqm_of_fewer_than_4_runs_is_named_their_mean():
+    from rliable import metrics
+
+    from bench.plots.stats import aggregate_name
+
+    three = np.array([[238.0], [868.3], [1468.9]])
+    assert metrics.aggregate_iqm(three) == pytest.approx(three.mean())  # trims none: the mean
+    four = np.array([[0.0], [1.0], [2.0], [100.0]])
+    assert metrics.aggregate_iqm(four) == pytest.approx(1.5) != four.mean()  # trims one each end
+    assert [aggregate_name(n) for n in (1, 2, 3, 4, 5)] == ["mean", "mean", "mean", "IQM", "IQM"]

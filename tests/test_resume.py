@@ -11,6 +11,7 @@ The machinery (load_checkpoint, the random states, open_resumed_csv, a finished 
 tested once in tests/test_checkpoint.py and tests/test_run.py.
 """
 
+import json
 import os
 import shutil
 
@@ -136,3 +137,24 @@ def test_a_finished_run_continued_is_the_longer_run_resumed(algo, tiny_args, tmp
         assert torch.equal(x, y), path
     final = torch.load(run_dir / "checkpoint.pt", weights_only=True)
     assert final["rb"]["size"] == STEPS and torch.equal(final["rb"]["obs"][:CHECKPOINT_AT], kept["rb"]["obs"])
+
+
+def test_resume_refuses_a_run_made_with_another_method_flag(tmp_path, assert_error_exit):
+    """A run made with --target-atom-weights equal (FQF's default before issue 47) is not continued at
+    the new default: one `error:` line naming the flag as the run was made, status 2, its files
+    untouched; with the flag given, it continues."""
+    from tests.conftest import cli_flags, main_in_process, tiny_for
+
+    args = dict(tiny_for("sac_fqf"), env="Pendulum-v1", total_timesteps=120, eval_freq=60, checkpoint_freq=60,
+                output_dir=str(tmp_path), run_name="r")
+    assert main_in_process("sac_fqf", cli_flags(**args, target_atom_weights="equal")).returncode == 0
+    run = tmp_path / "r"
+    before = {name: (run / name).read_bytes() for name in ("eval.csv", "config.json", "checkpoint.pt")}
+    proc = main_in_process("sac_fqf", cli_flags(**dict(args, total_timesteps=180), resume=True))
+    line = assert_error_exit(proc, code=2)
+    assert "made with --target-atom-weights equal" in line, line
+    assert {name: (run / name).read_bytes() for name in before} == before
+    proc = main_in_process("sac_fqf", cli_flags(**dict(args, total_timesteps=180), resume=True,
+                                                target_atom_weights="equal"))
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads((run / "config.json").read_text())["total_timesteps"] == 180

@@ -25,7 +25,7 @@ import os
 import random
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Optional
 
@@ -178,6 +178,23 @@ class NonFiniteFlag:
             raise FloatingPointError(f"non-finite loss at step {step}")
 
 
+def refuse_changed_method(args, config_path: str):
+    """--resume of a run made with other values of the script's own flags (its method: Args beyond
+    RunArgs) is refused: a default that changed (FQF's --target-atom-weights) must not switch a run's
+    method halfway. Keys the old config.json lacks (flags added since) are not compared."""
+    if not os.path.exists(config_path):
+        return
+    with open(config_path) as f:
+        made = json.load(f)
+    now = json.loads(json.dumps(asdict(args)))  # as config.json holds them (tuples as lists)
+    own = set(now) - {f.name for f in fields(RunArgs)}
+    changed = sorted(k for k in own if k in made and made[k] != now[k])
+    if changed:
+        given = " ".join(f"--{k.replace('_', '-')} {made[k]}" for k in changed)
+        raise UserError(f"--resume: the run in {os.path.dirname(config_path)} was made with {given} "
+                        f"(its config.json); give the same to continue it")
+
+
 class Run:
     """One run's folder, environments and outputs (see the module's docstring for the order of calls).
 
@@ -253,6 +270,7 @@ class Run:
         args, device = self.args, self.device
         self.modules, self.tensors = modules, tensors
         if args.resume and os.path.exists(self.checkpoint_path):
+            refuse_changed_method(args, os.path.join(self.dir, "config.json"))
             ckpt = load_checkpoint(self.checkpoint_path)
             for key, m in modules.items():
                 capturable = [g.get("capturable") for g in getattr(m, "param_groups", [])]  # this run's

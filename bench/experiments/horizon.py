@@ -9,8 +9,8 @@ finished run with a larger --total-timesteps: 50k, 100k, 150k, 200k), so a miles
 each run's eval.csv as it stands: the score at milestone M is the mean of the last 5 evaluations at
 or before M (the sweeps' score at M steps), for every run that has reached M. Writes into --out:
 
-- milestones.md / .csv: per milestone and agent, every run's score (seed: score), the IQM with its
-  stratified bootstrap 95% CI, and P(X > Y) with its CI for every pair of agents;
+- milestones.md / .csv: per milestone and agent, every run's score (seed: score), rliable's IQM (for
+  fewer than 4 runs their mean, and so named) with its stratified bootstrap 95% CI, and P(X > Y) with its CI for every pair of agents;
 - runs.md: per run, the steps it has reached, its score and wall time at each milestone, its final
   and best evaluation;
 - milestones.md also holds, per milestone, the comparisons the page decided before the runs (DECIDED:
@@ -55,7 +55,7 @@ if str(ROOT) not in sys.path:  # run as a file: the project root on the path, fo
     sys.path.insert(0, str(ROOT))
 from bench.experiments.quantile_gap import RUNAWAY_BIAS, RUNAWAY_Q, pairs_won, rank_test, scalars, smooth  # noqa: E402
 from bench.plots.runs import load_runs  # noqa: E402
-from bench.plots.stats import improvement_estimates, iqm_estimates  # noqa: E402
+from bench.plots.stats import aggregate_name, improvement_estimates, iqm_estimates  # noqa: E402
 
 LAST_EVALS = 5  # the sweeps' score: the mean of the last 5 evaluations
 WINDOW = 10_000  # the mechanisms' window
@@ -165,7 +165,7 @@ def runaway_cell(seeds_fired: list, reached: int) -> str:
     return f"{len(seeds_fired)} of {reached}{named}"
 
 
-def verdict(poi: dict, qr_fqf_won: float, pairs: int, gap: float, gap_50k) -> str:
+def verdict(poi: dict, qr_fqf_won: float, pairs: int, gap: float, gap_50k, agg: str = "IQM") -> str:
     """The page's rule, decided before the runs, at one milestone: every P(X > Y) interval between
     sac_qr, sac_iqn and sac_fqf holds 0.5 -> level; sac_qr above sac_fqf in every pair -> the gap
     stays, or grows where its IQM difference (gap) is larger than at 50k (gap_50k; None at 50k
@@ -174,11 +174,11 @@ def verdict(poi: dict, qr_fqf_won: float, pairs: int, gap: float, gap_50k) -> st
         return "level: every P(X > Y) interval between the three holds 0.5, as the paper finds"
     if qr_fqf_won == pairs and gap_50k is None:
         return (f"the 50k order, that later milestones are read against: sac_qr above sac_fqf in all {pairs} "
-                f"pairs, IQM difference {gap:.1f}")
+                f"pairs, {agg} difference {gap:.1f}")
     if qr_fqf_won == pairs:
         grows = gap > gap_50k
         return (f"the gap {'grows' if grows else 'stays'}: sac_qr above sac_fqf in all {pairs} pairs, "
-                f"IQM difference {gap:.1f} ({'larger' if grows else 'not larger'} than {gap_50k:.1f} at 50k)")
+                f"{agg} difference {gap:.1f} ({'larger' if grows else 'not larger'} than {gap_50k:.1f} at 50k)")
     return "neither rule holds: not level, and sac_qr not above sac_fqf in every pair"
 
 
@@ -269,8 +269,9 @@ def main(argv=None) -> int:
         iqm = iqm_estimates(arrays, args.reps)
         pairs = {f"{x} > {y}": (arrays[x], arrays[y]) for x in arrays for y in arrays if x != y}
         poi = improvement_estimates(pairs, args.reps) if pairs else {}
+        agg = aggregate_name(min(len(s) for s in scores.values()))  # of 3 runs rliable's IQM is their mean
         lines += [f"### {milestone // 1000}k steps", "",
-                  "| agent | runs | scores (seed: score) | IQM [95% CI] |", "|---|---|---|---|"]
+                  f"| agent | runs | scores (seed: score) | {agg} [95% CI] |", "|---|---|---|---|"]
         lines += [f"| {name} | {len(s)} | {' '.join(f'{seed}: {v:.1f}' for seed, v in s.items())} | {fmt(iqm[name])} |"
                   for name, s in scores.items()]
         if poi:
@@ -280,7 +281,7 @@ def main(argv=None) -> int:
         decided = [(x, y) for x, y in DECIDED + DECIDED_WIDTH if x in arrays and y in arrays]
         if decided:
             lines += ["", "Decided comparisons (X above Y):", "",
-                      "| X above Y | pairs won | one-sided rank p | IQM difference |", "|---|---|---|---|"]
+                      f"| X above Y | pairs won | one-sided rank p | {agg} difference |", "|---|---|---|---|"]
             for x, y in decided:
                 count, total = rank_test(arrays[x][:, 0], arrays[y][:, 0], "above")
                 lines.append(f"| {x} above {y} | {pairs_won(arrays[x][:, 0], arrays[y][:, 0]):g} of "
@@ -296,7 +297,7 @@ def main(argv=None) -> int:
             if milestone == MILESTONES[0] or gap_50k is not None:
                 qr, fqf = arrays["sac_qr"][:, 0], arrays["sac_fqf"][:, 0]
                 rule = verdict({pair: poi[f"{pair[0]} > {pair[1]}"] for pair in DECIDED},
-                               pairs_won(qr, fqf), qr.size * fqf.size, gap, gap_50k)
+                               pairs_won(qr, fqf), qr.size * fqf.size, gap, gap_50k, agg)
                 lines += ["", f"By the page's rule: {rule}."]
             gap_50k = gap if milestone == MILESTONES[0] else gap_50k
         lines.append("")

@@ -4,6 +4,14 @@
     python bench/experiments/same_outputs.py make runs/same_after                      # this tree's
     python bench/experiments/same_outputs.py compare runs/same_before runs/same_after
 
+A change of default is checked the same way, the old default given to the new tree with `--also
+KEY=VALUE` (to `make` and to `compare`, for every run of a script that has the flag, but a setting
+that sets it itself): FQF's `--target-atom-weights` (equal until issue 47, width since) as
+
+    python bench/experiments/same_outputs.py make runs/same_before --tree /tmp/before --algos td3_fqf sac_fqf
+    python bench/experiments/same_outputs.py make runs/same_after --algos td3_fqf sac_fqf --also target_atom_weights=equal
+    python bench/experiments/same_outputs.py compare runs/same_before runs/same_after --also target_atom_weights=equal
+
 `make` runs every script of a tree (its algos/) eagerly on the CPU (--no-compile, one thread, seed
 3) on Pendulum-v1 for 600 steps in each setting of SETTINGS: plain, --risk cvar, all four noise
 flags, and the scripts' own variants (IQN --fraction-sampling per-row, FQF --target-atom-weights
@@ -46,7 +54,13 @@ KEEP_CHECKPOINT = ("import os, runpy, sys; remove = os.remove; "
                    "runpy.run_path(sys.argv[0], run_name='__main__')")
 
 
-def flags(args: dict) -> list:
+ALSO = {}  # --also: KEY -> VALUE, given to every run whose script has the flag (but where a setting sets it)
+
+
+def flags(args: dict, tree: Path = None, algo: str = None) -> list:
+    if tree is not None:
+        script = (tree / "algos" / f"{algo}.py").read_text()
+        args = {**{k: v for k, v in ALSO.items() if f"    {k}:" in script}, **args}
     out = ["--no-compile", "--no-progress", "--no-cuda"]
     for key, value in args.items():
         out += [f"--{key.replace('_', '-')}", str(value)]
@@ -75,7 +89,7 @@ def make(out: Path, tree: Path, algos: list, jobs: int, settings=None):
         for algo in (a for a in names if a in algos):
             name = f"{algo}__{setting}"
             shutil.rmtree(out / name, ignore_errors=True)  # a rerun's TensorBoard events must not add to old ones
-            argv = flags(dict(BASE, **extra, output_dir=out.resolve(), run_name=name))
+            argv = flags(dict(BASE, **extra, output_dir=out.resolve(), run_name=name), tree, algo)
             if setting == "plain" and keeps_last_checkpoint(tree):  # the step-300 checkpoint is the one kept
                 argv.append("--no-keep-checkpoint")
             tasks.append((algo, argv, setting == "plain"))
@@ -94,7 +108,8 @@ def make(out: Path, tree: Path, algos: list, jobs: int, settings=None):
         shutil.rmtree(resumed, ignore_errors=True)
         shutil.copytree(resume, resumed)
     with ThreadPoolExecutor(jobs) as pool:
-        list(pool.map(lambda algo: run(tree, algo, flags(dict(BASE, output_dir=out.resolve(), run_name=f"{algo}__resumed")) + ["--resume"]), algos))
+        list(pool.map(lambda algo: run(tree, algo, flags(dict(BASE, output_dir=out.resolve(), run_name=f"{algo}__resumed"), tree, algo)
+                                             + ["--resume"]), algos))
     print(f"{len(tasks)} runs and {len(algos)} resumed checkpoints in {out}")
 
 
@@ -136,7 +151,7 @@ def compare(a: Path, b: Path, tree_b: Path) -> int:
         target = b / f"{algo}__resumed_from_a"
         shutil.rmtree(target, ignore_errors=True)
         shutil.copytree(resume, target)
-        run(tree_b, algo, flags(dict(BASE, output_dir=b.resolve(), run_name=target.name)) + ["--resume"])
+        run(tree_b, algo, flags(dict(BASE, output_dir=b.resolve(), run_name=target.name), tree_b, algo) + ["--resume"])
         diffs = same(a / f"{algo}__resumed", target)
         failed += bool(diffs)
         print(f"{target.name:24s} {'same' if not diffs else 'DIFFERS: ' + ', '.join(diffs)}")
@@ -157,7 +172,15 @@ def main():
     c.add_argument("a", type=Path)
     c.add_argument("b", type=Path)
     c.add_argument("--tree-b", type=Path, default=ROOT, help="the tree that resumes a's checkpoints (default: this one)")
+    for p in (m, c):
+        p.add_argument("--also", nargs="+", default=[], metavar="KEY=VALUE",
+                       help="flags given to every run of a script that has them (an old default, after it changed)")
     args = parser.parse_args()
+    for item in args.also:
+        key, sep, value = item.partition("=")
+        if not sep:
+            parser.error(f"--also {item}: KEY=VALUE")
+        ALSO[key.replace("-", "_")] = value
     if args.command == "make":
         make(args.out, args.tree.resolve(), args.algos, args.jobs, args.settings)
     else:

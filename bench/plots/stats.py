@@ -86,6 +86,12 @@ def score_matrices(groups: dict, last_evals: int) -> dict:
     return result, normalisers
 
 
+def aggregate_name(runs: int) -> str:
+    """What rliable's IQM of `runs` runs is: it trims floor(runs / 4) from each end, so below 4 runs
+    none, and it is their mean (its stratified 95% interval, for 3 runs, [lowest, highest])."""
+    return "IQM" if runs >= 4 else "mean"
+
+
 def iqm_estimates(scores: dict, reps: int, seed: int = 0):
     """rliable's IQM and its stratified bootstrap 95% CI per entry of {key: (runs, tasks)}:
     {key: (iqm, low, high)}, each entry resampled from its own seeded stream (bootstrap_each)."""
