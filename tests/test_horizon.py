@@ -139,3 +139,21 @@ def test_an_iqm_of_fewer_than_4_runs_is_named_their_mean():
     four = np.array([[0.0], [1.0], [2.0], [100.0]])
     assert metrics.aggregate_iqm(four) == pytest.approx(1.5) != four.mean()  # trims one each end
     assert [aggregate_name(n) for n in (1, 2, 3, 4, 5)] == ["mean", "mean", "mean", "IQM", "IQM"]
+
+
+def test_an_archived_run_holds_no_path_of_the_machine_that_made_it(tmp_path):
+    horizon = load_bench("experiments.horizon")
+    project = tmp_path / "elsewhere" / "project"
+    run = write_run_folder(project / "runs" / "parts" / "p" / "HopperBulletEnv-v0__sac_qr__N7__s1",
+                           {"algo": "sac_qr", "env": "HopperBulletEnv-v0", "seed": 1, "n_quantiles": 7,
+                            "output_dir": str(project / "runs" / "parts" / "p")}, [1.0] * 3,
+                           summary={"run_dir": str(project / "runs" / "parts" / "p" / "x")})
+    (run / "run.log").write_text(f"{project}/.venv/bin/python {project}/algos/sac_qr.py --output-dir "
+                                 f"{project}/runs/parts/p\nlosses/alpha /alpha 0.2\n")
+    horizon.archive_run(run, {}, tmp_path / "archive")
+    kept = tmp_path / "archive" / run.name
+    assert json.loads((kept / "config.json").read_text())["output_dir"] == "runs/parts/p"
+    assert json.loads((kept / "summary.json").read_text())["run_dir"] == "runs/parts/p/x"
+    assert (kept / "run.log").read_text() == (".venv/bin/python algos/sac_qr.py --output-dir runs/parts/p\n"
+                                              "losses/alpha /alpha 0.2\n")
+    assert str(tmp_path) not in "".join(p.read_text() for p in kept.iterdir())

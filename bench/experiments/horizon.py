@@ -43,6 +43,7 @@ from it as from the run itself.
 
 import argparse
 import csv
+import re
 import shutil
 import sys
 from collections import defaultdict
@@ -122,15 +123,30 @@ def machine() -> str:
     return f"{cpu}, torch {torch.__version__}, CPU capability {torch.backends.cpu.get_cpu_capability()}"
 
 
+# a path of the machine that made a run: everything before the project's own runs/, algos/ or .venv/
+MACHINE_PATH = re.compile(r"(?<![\w.])/[^\s\"',:]*?/(?=(?:runs|algos|\.venv)/)")
+WITH_PATHS = ("config.json", "summary.json", "run.log")  # the files a run writes its folders into
+
+
+def project_relative(text: str) -> str:
+    """The text with every path of the machine that made the run made relative to its project:
+    /work/hz/runs/horizon/X -> runs/horizon/X, /work/hz/.venv/bin/python -> .venv/bin/python."""
+    return MACHINE_PATH.sub("", text)
+
+
 def archive_run(run_dir: Path, logged: dict, into: Path):
     """The run's small files and its mechanisms' scalars (scalars.csv, a column per tag, as logged) in
-    into/<run>: the float32 TensorBoard values written in full, so that they read back the same; and
-    machine.txt, the machine archiving it, where the run has none yet (runs/ is this machine's)."""
+    into/<run>: the float32 TensorBoard values written in full, so that they read back the same;
+    config.json, summary.json and run.log with their paths relative to the project (no path of the
+    machine that made it); and machine.txt, the machine archiving it, where the run has none yet
+    (runs/ is this machine's)."""
     into = into / run_dir.name
     into.mkdir(parents=True, exist_ok=True)
     for name in ARCHIVED:
         if (run_dir / name).exists():
             shutil.copy2(run_dir / name, into / name)
+            if name in WITH_PATHS:
+                (into / name).write_text(project_relative((run_dir / name).read_text()))
     if not (into / "machine.txt").exists():
         (into / "machine.txt").write_text(f"archived on: {machine()}\n")
     tags = [tag for tag, _ in MECHANISMS if tag in logged and tag != "calibration"]
