@@ -64,11 +64,11 @@ Pendulum-v1__tau-beta0.3,0.3, tasks.risky:RiskyChoice-v0__cvar0.25) in every fig
 Figures and tables cover what exists, and say what is missing. Every file, column and figure:
 docs/plot-outputs.md.
 
-This file is the entry point (the flags, which runs enter, the order of the outputs); the work is in
-    plot_runs.py     reading the run folders, the algorithm grid, a run's scores, what is missing
-    plot_stats.py    statistics over seeds and rliable's (IQM, intervals, P(X > Y), profiles)
-    plot_tables.py   the tables' rows and their CSV and Markdown writers
-    plot_figures.py  the matplotlib figures
+This file is the entry point (the flags, which runs enter, the order of the outputs); the work is in bench/plots/
+    runs.py          reading the run folders, the algorithm grid, a run's scores, what is missing
+    stats.py         statistics over seeds and rliable's (IQM, intervals, P(X > Y), profiles)
+    tables.py        the tables' rows and their CSV and Markdown writers
+    figures.py       the matplotlib figures
 """
 
 import argparse
