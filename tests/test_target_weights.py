@@ -62,3 +62,18 @@ def test_the_bootstrap_carries_b_by_about_gamma_over_one_minus_gamma(rows):
             assert 0.6 < r["difference"] / r["carried"] < 1.4  # "about": the two fixed points' q differ
         # ten times the horizon, about ten times the difference
         assert 5 < rows[0.99, "top"]["difference"] / rows[0.9, "top"]["difference"] < 20
+
+
+def test_more_atoms_of_the_same_shape_keep_the_bias():
+    # tau_j = F(j / N): b tends to the integral of (1 - F') q(F), not to 0, so the N = 51 critic's
+    # equal-weight bias is no smaller than N = 7's, and width's own error shrinks with N
+    rows = {(r["n"], r["fractions"]): r for n in (7, 51) for r in tw.table([0.9], tw.shaped_fractions(n))}
+    for shape in ("top", "bottom"):
+        few, many = rows[7, shape], rows[51, shape]
+        assert abs(many["equal"]["bias"]) >= abs(few["equal"]["bias"]) * 0.9
+        assert np.sign(many["b"]) == np.sign(few["b"]) == (1 if shape == "top" else -1)
+        assert abs(many["width"]["bias"]) < abs(few["width"]["bias"])
+    assert rows[51, "equal"]["difference"] == 0
+    taus = tw.shaped_fractions(4)
+    assert taus["top"].tolist() == [0.0, 1 - 0.75 ** 3, 0.875, 1 - 0.25 ** 3, 1.0]
+    assert taus["bottom"].tolist() == [0.0, 0.25 ** 3, 0.125, 0.75 ** 3, 1.0]

@@ -1,12 +1,13 @@
 """Why FQF's target atoms are weighted by their widths: the bias of equal weights, computed exactly.
 
     python bench/experiments/target_weights.py [--gammas 0.9 0.99] [--out docs/figures/target_weights.md]
+    python bench/experiments/target_weights.py --n-quantiles 7 51 [--gammas 0.99]
 
 A task whose return distribution is known: one state, one action, a skewed reward every step (R
 exponential with mean 1, as its 1000 equiprobable quantiles: -ln(1 - u) at u = (m + 1/2) / 1000),
 discount gamma, no end. Its return Z = sum_t gamma^t R_t, the R_t independent, has the mean E[Z] =
-E[R] / (1 - gamma) exactly (E[R] the mean of the 1000 atoms). A critic of N quantiles at fixed unequal fractions 0 = tau_0 < ... <
-tau_N = 1 (FQF's, frozen) is trained by the quantile-regression backup until it stops moving: each
+E[R] / (1 - gamma) exactly (E[R] the mean of the 1000 atoms). A critic of N quantiles at fixed
+unequal fractions 0 = tau_0 < ... < tau_N = 1 (FQF's, frozen) is trained by the quantile-regression backup until it stops moving: each
 backup sets q_i to the tau_hat_i quantile (tau_hat_i = (tau_i + tau_{i+1}) / 2) of the target
 distribution, the atoms r + gamma q_j with probabilities P(r) w_j, which is what the quantile loss
 converges to for that target (its minimiser; kappa -> 0). Two weightings of the target atoms:
@@ -24,6 +25,12 @@ narrow steps hold the large q_j, and equal weights give them more than their wid
 they crowd at the bottom. The bootstrap carries it: a fixed point Q = E[R] + gamma (Q + b) is off by
 gamma b / (1 - gamma), 9 b at gamma 0.9, 99 b at 0.99. What is left under width is the quantile
 projection's own error (N atoms for a continuous return), the same as QR-DQN's at those fractions.
+
+More atoms do not shrink b where the fractions keep their shape: with tau_j = F(j / N) for a smooth
+F, b -> integral_0^1 (1 - F'(u)) q(F(u)) du as N grows (q the quantile function), the mean of the
+distorted return q(F(U)) less the true one, not 0. --n-quantiles shows it: at each N, fractions of
+one shape, crowded at the top (tau = 1 - (1 - u)^3, near the N = 7 "top" below), at the bottom
+(tau = u^3) and equal.
 
 Prints (and writes with --out) one row per gamma, fractions and weighting: the fixed point's Q, the
 true mean, Q's bias, b at the fixed point, gamma b / (1 - gamma), and the backups it took. Seconds on
@@ -47,6 +54,18 @@ FRACTIONS = {
     "equal": np.linspace(0.0, 1.0, 8),
 }
 WEIGHTINGS = ("equal", "width")
+# the same crowding at any N: tau_j = F(j / N)
+SHAPES = {
+    "top": lambda u: 1 - (1 - u) ** 3,
+    "bottom": lambda u: u ** 3,
+    "equal": lambda u: u,
+}
+
+
+def shaped_fractions(n: int) -> dict:
+    """{shape: taus (n + 1,)}, tau_j = F(j / n) for each F of SHAPES."""
+    u = np.linspace(0.0, 1.0, n + 1)
+    return {name: f(u) for name, f in SHAPES.items()}
 
 
 def atom_weights(taus: np.ndarray, weighting: str) -> np.ndarray:
@@ -94,15 +113,15 @@ def fixed_point(taus: np.ndarray, weighting: str, gamma: float, tol=1e-10, max_b
     raise RuntimeError(f"no fixed point in {max_backups} backups")
 
 
-def table(gammas) -> list:
-    """One dict per gamma and fractions: each weighting's fixed point (q, Q, its bias against the true
+def table(gammas, fractions=None) -> list:
+    """One dict per gamma and fractions ({name: taus}, default FRACTIONS): each weighting's fixed point (q, Q, its bias against the true
     mean, backups), b at equal's fixed point and what the bootstrap makes of it, gamma b / (1 - gamma),
     beside the difference it predicts, Q(equal) - Q(width)."""
     rows = []
     for gamma in gammas:
         true_mean = float(REWARDS @ REWARD_PROBS) / (1 - gamma)
-        for name, taus in FRACTIONS.items():
-            row = dict(gamma=gamma, fractions=name, true_mean=true_mean)
+        for name, taus in (FRACTIONS if fractions is None else fractions).items():
+            row = dict(gamma=gamma, fractions=name, n=len(taus) - 1, true_mean=true_mean)
             for weighting in WEIGHTINGS:
                 q, backups = fixed_point(taus, weighting, gamma)
                 row[weighting] = dict(q=q, Q=staircase_mean(q, taus), backups=backups)
@@ -114,13 +133,13 @@ def table(gammas) -> list:
     return rows
 
 
-def markdown(rows) -> str:
-    lines = ["| gamma | fractions (N = 7) | true mean | Q, width | its bias | Q, equal | its bias | "
+def markdown(rows, with_n=False) -> str:
+    lines = ["| gamma | " + ("N | fractions" if with_n else "fractions (N = 7)") + " | true mean | Q, width | its bias | Q, equal | its bias | "
              "b = sum_j (1/N - w_j) q_j | gamma b / (1 - gamma) | Q(equal) - Q(width) |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "|---|" + ("---:|" if with_n else "") + "---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         w, e = r["width"], r["equal"]
-        lines.append(f"| {r['gamma']} | {r['fractions']} | {r['true_mean']:.2f} | {w['Q']:.2f} | {w['bias']:+.2f} | "
+        lines.append(f"| {r['gamma']} | " + (f"{r['n']} | " if with_n else "") + f"{r['fractions']} | {r['true_mean']:.2f} | {w['Q']:.2f} | {w['bias']:+.2f} | "
                      f"{e['Q']:.2f} | {e['bias']:+.2f} | {r['b']:+.3f} | {r['carried']:+.2f} | {r['difference']:+.2f} |")
     return "\n".join(lines) + "\n"
 
@@ -128,11 +147,19 @@ def markdown(rows) -> str:
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--gammas", type=float, nargs="+", default=[0.9, 0.99])
+    parser.add_argument("--n-quantiles", type=int, nargs="+",
+                        help="fractions of one shape at each N (SHAPES), in place of the N = 7 ones of FRACTIONS")
     parser.add_argument("--out", type=Path, help="also write the table here (Markdown)")
     args = parser.parse_args()
     if any(not 0 < g < 1 for g in args.gammas):
         sys.exit("error: --gammas: each in (0, 1), the return of a task with no end diverges at 1")
-    text = markdown(table(args.gammas))
+    if args.n_quantiles and min(args.n_quantiles) < 2:
+        sys.exit("error: --n-quantiles: each at least 2 (one quantile has no unequal fractions)")
+    if args.n_quantiles:
+        rows = [r for n in args.n_quantiles for r in table(args.gammas, shaped_fractions(n))]
+        text = markdown(sorted(rows, key=lambda r: (r["gamma"], list(SHAPES).index(r["fractions"]), r["n"])), with_n=True)
+    else:
+        text = markdown(table(args.gammas))
     print(text, end="")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

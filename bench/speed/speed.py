@@ -1,16 +1,18 @@
 """Steps per second of the six scripts (and, with --peers, of SB3 SAC/TD3 and sb3-contrib TQC).
 
     ./benchmark.sh --speed [--env HopperBulletEnv-v0] [--n-quantiles "7 51 100"] [--modes "compiled eager"] [--peers]
+        [-- --threads 1 ...]
 
 Each configuration trains for `--warmup` updates after `--learning-starts` random steps, then the
-rate is measured over the next `--measure` steps: environment step, acting and one update each,
-no evaluation and no calibration rollouts (--calibration-episodes 0). The scripts run one at a time,
-each in its own process, with the threads torch gives them (so every row sees the same machine);
-the peers on the scripts' device (the GPU where there is one, unless --no-cuda is passed to the
-scripts). --modes "compiled eager" times each script with --compile and with --no-compile (a row
-each); a compiled run that fell back to eager, or whose update was not captured as a CUDA graph,
-says so in its row (from the script's warnings), never passing for a compiled speed. Prints a
-Markdown table; --output also writes it (and the numbers as JSON beside it).
+rate is measured over the next `--measure` steps: environment step, acting and one update each, no
+evaluation and no calibration rollouts (--calibration-episodes 0). The scripts run one at a time,
+each in its own process, with the threads torch gives them (so every row sees the same machine) and
+the flags after `--` (`-- --threads 1`: one thread each, as the sweeps' runs); the peers on the
+scripts' device (the GPU where there is one, unless --no-cuda is passed to the scripts). --modes
+"compiled eager" times each script with --compile and with --no-compile (a row each); a compiled run
+that fell back to eager, or whose update was not captured as a CUDA graph, says so in its row (from
+the script's warnings), never passing for a compiled speed. Prints a Markdown table; --output also
+writes it (and the numbers as JSON beside it).
 """
 
 import argparse
@@ -128,6 +130,8 @@ def main():
     p.add_argument("--peer-measure", type=int, default=300, help="steps measured for the peers")
     p.add_argument("--output", help="also write the Markdown table to this file")
     args, extra = p.parse_known_args()
+    if extra[:1] == ["--"]:  # benchmark.sh's way of passing flags to every script: -- then the flags
+        extra = extra[1:]
     if (args.learning_starts + args.warmup) % 100 or args.measure % 100:
         p.error("--learning-starts + --warmup and --measure must be multiples of 100 (the SPS logging interval)")
     ns = [int(n) for n in args.n_quantiles.split()]
