@@ -64,6 +64,7 @@ nav:
       - The quantile gap: results/quantile-gap.md
       - Hopper to 200k: results/horizon.md
       - Ant, 100k, ten agents: results/ant100k.md
+      - Hopper, N = 7 against 51: results/hopper-resolution.md
       - Tuning on Pendulum: results/tune-pendulum.md
       - Ant and Humanoid, 100k, one seed: results/ant-humanoid100k.md
   - Speed: speed.md

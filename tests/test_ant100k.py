@@ -59,11 +59,16 @@ def test_the_archive_reads_back_as_the_runs(tmp_path):
     run = fake(main, "sac_qr", 1, [5.0] * 10, calibration=[(100_000, 60, 50)])
     (run / "config.json").write_text(json.dumps({"algo": "sac_qr", "env": "AntBulletEnv-v0", "seed": 1, "n_quantiles": 7,
                                                  "output_dir": str(tmp_path / "p" / "runs" / "ant100k")}))
+    (run / "model.pt").write_bytes(b"seed 1's model")
     fake(main, "td3_qr", 1, [5.0] * 6)  # 60k: short of 100k, not archived
+    two = fake(main, "sac_iqn", 2, [5.0] * 10)
+    (two / "model.pt").write_bytes(b"seed 2's model")
     first, archive = tmp_path / "out", tmp_path / "archive"
     assert ant.main([str(main), "--out", str(first), "--reps", "50", "--archive", str(archive)]) == 0
     kept = archive / "ant100k"
-    assert [p.name for p in kept.iterdir()] == [run.name]
+    assert sorted(p.name for p in kept.iterdir()) == sorted([run.name, two.name])
+    assert (kept / run.name / "model.pt").read_bytes() == b"seed 1's model"  # the pictures' seed: its model kept
+    assert not (kept / two.name / "model.pt").exists()
     assert json.loads((kept / run.name / "config.json").read_text())["output_dir"] == "runs/ant100k"
     again = tmp_path / "again"
     assert ant.main([str(kept), "--out", str(again), "--reps", "50"]) == 0

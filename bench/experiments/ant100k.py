@@ -21,11 +21,14 @@ evaluations at or before M (horizon.py's score_at). Writes into --out:
 - strategies.png: per actor (SAC, TD3) the evaluation return of its five agents over the steps,
   the mean over seeds with the band from the lowest to the highest (the paper's main Ant figure);
 - td3_vs_sac.png: per strategy, SAC beside TD3 (the paper's second Ant figure).
---archive keeps every run that has reached the last milestone, as horizon.py --archive does.
+--archive keeps every run that has reached the last milestone, as horizon.py --archive does, and the
+model.pt of its seed PICTURE_SEED runs (about 1 MB each), from which the page's distribution pictures
+are drawn (bench/experiments/quantile_functions.py reads the archived folder as a run's).
 """
 
 import argparse
 import csv
+import shutil
 import sys
 from collections import defaultdict
 from pathlib import Path
@@ -44,6 +47,7 @@ MILESTONES = [50_000, 100_000]
 WINDOW = 10_000  # one calibration per window, at its end
 ACTORS = ("sac", "td3")
 STRATEGIES = ("qr", "iqn", "fqf", "fqf equal", None)  # None: the expected-value baseline
+PICTURE_SEED = 1  # the distribution pictures are of one seed per agent (as docs/features.md's): its model is kept
 
 
 def agent(actor: str, strategy) -> str:
@@ -162,6 +166,75 @@ def draw(agents: dict, out: Path, milestones: list):
     plt.close(fig)
 
 
+def write_tables(agents: dict, names: list, comparisons: list, milestones: list, out: Path, reps: int) -> list:
+    """runs.md, milestones.md / .csv and runaway.md of the agents (in the order of names) into out, with
+    the decided comparisons [(question, X, Y)] whose agents both have runs; returns milestones.md's lines."""
+    runs_md = ["| run | steps | " + " | ".join(f"score at {m // 1000}k (wall time)" for m in milestones)
+               + " | final | best (its step) |", "|---|---|" + "---|" * (len(milestones) + 2)]
+    for name in names:
+        for r in agents[name]:
+            walls, cells = wall_times(r.path), []
+            for m in milestones:
+                s = score_at(r.steps, r.returns, m)
+                cells.append("" if s is None else f"{s:.1f} ({walls[m]:.0f} s)" if m in walls else f"{s:.1f}")
+            best = int(np.argmax(r.returns))
+            runs_md.append(f"| {name} seed {r.seed} | {int(r.steps.max())} | " + " | ".join(cells)
+                           + f" | {r.returns[-1]:.1f} | {r.returns[best]:.1f} ({int(r.steps[best])}) |")
+    (out / "runs.md").write_text("\n".join(runs_md) + "\n")
+
+    lines, csv_rows = [], [["milestone", "agent", "seed", "score"]]
+    for m in milestones:
+        scores = {}
+        for name in names:
+            found = {r.seed: score_at(r.steps, r.returns, m) for r in agents[name]}
+            found = {seed: s for seed, s in found.items() if s is not None}
+            if found:
+                scores[name] = found
+                csv_rows += [[m, name, seed, f"{s:.4f}"] for seed, s in found.items()]
+        if not scores:
+            continue
+        arrays = {name: np.array(list(s.values())).reshape(-1, 1) for name, s in scores.items()}
+        agg = aggregate_name(min(len(s) for s in scores.values()))
+        means = iqm_estimates(arrays, reps)
+        lines += [f"### {m // 1000}k steps", "", f"| agent | runs | scores (seed: score) | {agg} [95% CI] |",
+                  "|---|---|---|---|"]
+        lines += [f"| {name} | {len(s)} | {' '.join(f'{seed}: {v:.1f}' for seed, v in s.items())} | {fmt(means[name])} |"
+                  for name, s in scores.items()]
+        decided = [(q, x, y) for q, x, y in comparisons if x in arrays and y in arrays]
+        if decided:
+            poi = improvement_estimates({f"{x} > {y}": (arrays[x], arrays[y]) for _, x, y in decided}, reps)
+            lines += ["", "Decided comparisons (X above Y?):", "",
+                      f"| question | X | Y | runs | pairs won | one-sided rank p | P(X > Y) [95% CI] | {agg} difference | reading |",
+                      "|---|---|---|---|---|---|---|---|---|"]
+            for q, x, y in decided:
+                a, b = arrays[x][:, 0], arrays[y][:, 0]
+                won, count_total = pairs_won(a, b), rank_test(a, b, "above")
+                est = poi[f"{x} > {y}"]
+                lines.append(f"| {q} | {x} | {y} | {a.size} v {b.size} | {won:g} of {a.size * b.size} | "
+                             f"{count_total[0]}/{count_total[1]} = {count_total[0] / count_total[1]:.3f} | {fmt(est)} | "
+                             f"{means[x][0] - means[y][0]:.1f} | {reading(won, a.size * b.size, est)} |")
+        lines.append("")
+    (out / "milestones.md").write_text("\n".join(lines) + "\n")
+    with open(out / "milestones.csv", "w") as f:
+        f.write("\n".join(",".join(map(str, row)) for row in csv_rows) + "\n")
+
+    run_lines = ["| run | step | critic's Q | mean return of its rollouts | bias |", "|---|---|---|---|---|"]
+    for name in names:
+        for r in agents[name]:
+            run_lines += [f"| {name} seed {r.seed} | {step // 1000}k | {q:.1f} | {ret:.1f} | {bias:+.1f} |"
+                          for step, q, ret, bias in calibrations(r)]
+    count_lines = ["| agent | " + " | ".join(f"up to {m // 1000}k" for m in milestones) + " |",
+                   "|---|" + "---|" * len(milestones)]
+    count_lines += [f"| {name} | " + " | ".join(runaway_cell(agents[name], m) for m in milestones) + " |"
+                    for name in names]
+    (out / "runaway.md").write_text(
+        f"Windows of {WINDOW // 1000}k steps whose one calibration (at the window's end) has a bias above "
+        f"+{RUNAWAY_BIAS:g} (the critic's Q minus the mean discounted return of its rollouts), of all the "
+        "windows of the agent's runs up to the milestone:\n\n" + "\n".join(count_lines)
+        + "\n\nEvery calibration:\n\n" + "\n".join(run_lines) + "\n")
+    return lines
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("dirs", nargs="+", type=Path, help="the defaults' folder, then the equal-weight FQF runs' folder")
@@ -181,69 +254,7 @@ def main(argv=None) -> int:
         return 2
     names = [n for n in (agent(a, s) for a in ACTORS for s in STRATEGIES) if n in agents]
 
-    runs_md = ["| run | steps | " + " | ".join(f"score at {m // 1000}k (wall time)" for m in args.milestones)
-               + " | final | best (its step) |", "|---|---|" + "---|" * (len(args.milestones) + 2)]
-    for name in names:
-        for r in agents[name]:
-            walls, cells = wall_times(r.path), []
-            for m in args.milestones:
-                s = score_at(r.steps, r.returns, m)
-                cells.append("" if s is None else f"{s:.1f} ({walls[m]:.0f} s)" if m in walls else f"{s:.1f}")
-            best = int(np.argmax(r.returns))
-            runs_md.append(f"| {name} seed {r.seed} | {int(r.steps.max())} | " + " | ".join(cells)
-                           + f" | {r.returns[-1]:.1f} | {r.returns[best]:.1f} ({int(r.steps[best])}) |")
-    (args.out / "runs.md").write_text("\n".join(runs_md) + "\n")
-
-    lines, csv_rows = [], [["milestone", "agent", "seed", "score"]]
-    for m in args.milestones:
-        scores = {}
-        for name in names:
-            found = {r.seed: score_at(r.steps, r.returns, m) for r in agents[name]}
-            found = {seed: s for seed, s in found.items() if s is not None}
-            if found:
-                scores[name] = found
-                csv_rows += [[m, name, seed, f"{s:.4f}"] for seed, s in found.items()]
-        if not scores:
-            continue
-        arrays = {name: np.array(list(s.values())).reshape(-1, 1) for name, s in scores.items()}
-        agg = aggregate_name(min(len(s) for s in scores.values()))
-        means = iqm_estimates(arrays, args.reps)
-        lines += [f"### {m // 1000}k steps", "", f"| agent | runs | scores (seed: score) | {agg} [95% CI] |",
-                  "|---|---|---|---|"]
-        lines += [f"| {name} | {len(s)} | {' '.join(f'{seed}: {v:.1f}' for seed, v in s.items())} | {fmt(means[name])} |"
-                  for name, s in scores.items()]
-        decided = [(q, x, y) for q, x, y in COMPARISONS if x in arrays and y in arrays]
-        if decided:
-            poi = improvement_estimates({f"{x} > {y}": (arrays[x], arrays[y]) for _, x, y in decided}, args.reps)
-            lines += ["", "Decided comparisons (X above Y?):", "",
-                      f"| question | X | Y | runs | pairs won | one-sided rank p | P(X > Y) [95% CI] | {agg} difference | reading |",
-                      "|---|---|---|---|---|---|---|---|---|"]
-            for q, x, y in decided:
-                a, b = arrays[x][:, 0], arrays[y][:, 0]
-                won, count_total = pairs_won(a, b), rank_test(a, b, "above")
-                est = poi[f"{x} > {y}"]
-                lines.append(f"| {q} | {x} | {y} | {a.size} v {b.size} | {won:g} of {a.size * b.size} | "
-                             f"{count_total[0]}/{count_total[1]} = {count_total[0] / count_total[1]:.3f} | {fmt(est)} | "
-                             f"{means[x][0] - means[y][0]:.1f} | {reading(won, a.size * b.size, est)} |")
-        lines.append("")
-    (args.out / "milestones.md").write_text("\n".join(lines) + "\n")
-    with open(args.out / "milestones.csv", "w") as f:
-        f.write("\n".join(",".join(map(str, row)) for row in csv_rows) + "\n")
-
-    run_lines = ["| run | step | critic's Q | mean return of its rollouts | bias |", "|---|---|---|---|---|"]
-    for name in names:
-        for r in agents[name]:
-            run_lines += [f"| {name} seed {r.seed} | {step // 1000}k | {q:.1f} | {ret:.1f} | {bias:+.1f} |"
-                          for step, q, ret, bias in calibrations(r)]
-    count_lines = ["| agent | " + " | ".join(f"up to {m // 1000}k" for m in args.milestones) + " |",
-                   "|---|" + "---|" * len(args.milestones)]
-    count_lines += [f"| {name} | " + " | ".join(runaway_cell(agents[name], m) for m in args.milestones) + " |"
-                    for name in names]
-    (args.out / "runaway.md").write_text(
-        f"Windows of {WINDOW // 1000}k steps whose one calibration (at the window's end) has a bias above "
-        f"+{RUNAWAY_BIAS:g} (the critic's Q minus the mean discounted return of its rollouts), of all the "
-        "windows of the agent's runs up to the milestone:\n\n" + "\n".join(count_lines)
-        + "\n\nEvery calibration:\n\n" + "\n".join(run_lines) + "\n")
+    lines = write_tables(agents, names, COMPARISONS, args.milestones, args.out, args.reps)
     draw(agents, args.out, args.milestones)
 
     if args.archive:
@@ -253,6 +264,8 @@ def main(argv=None) -> int:
                 for r in agents[name]:
                     if r.path.parent == folder and r.steps.max() >= args.milestones[-1]:
                         archive_run(r.path, read_scalars(r.path), args.archive / folder.name)
+                        if r.seed == PICTURE_SEED and (r.path / "model.pt").exists():
+                            shutil.copy2(r.path / "model.pt", args.archive / folder.name / r.path.name / "model.pt")
                         kept += 1
         print(f"archived {kept} run(s) at {args.milestones[-1]} steps into {args.archive}")
     print("\n".join(lines))
