@@ -33,8 +33,9 @@ one shape, crowded at the top (tau = 1 - (1 - u)^3, near the N = 7 "top" below),
 (tau = u^3) and equal.
 
 Prints (and writes with --out) one row per gamma, fractions and weighting: the fixed point's Q, the
-true mean, Q's bias, b at the fixed point, gamma b / (1 - gamma), and the backups it took. Seconds on
-a CPU (--n-quantiles 7 51 200: minutes, N = 200 the slow one); tests/test_target_weights.py checks the backup by hand and the signs and scales.
+true mean, Q's bias, b at the fixed point, gamma b / (1 - gamma), and the backups it took. Seconds
+on a CPU (--n-quantiles 7 51 200: minutes, N = 200 the slow one); tests/test_target_weights.py
+checks the backup by hand and the signs and scales.
 """
 
 import argparse
