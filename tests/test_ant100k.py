@@ -46,6 +46,7 @@ def test_tables(tmp_path):
     runaway = (out / "runaway.md").read_text()
     # windows at multiples of 10k only (25k is not one); bias 70 at 20k in each seed; 60k adds +10
     assert "| sac_fqf | 3 of 6 windows (seed 1: 20k; seed 2: 20k; seed 3: 20k), largest +70.0 | 3 of 9 windows" in runaway
+    assert ant.reading(1, 1, (1.0, 1.0, 1.0)) == "too few runs: the rule reads 9 pairs"  # 1 against 1: no reading
     assert "| sac_fqf equal | 0 of 3 windows, largest -20.0 | 0 of 3 windows, largest -20.0 |" in runaway
     assert "| sac_fqf seed 1 | 20k | 100.0 | 30.0 | +70.0 |" in runaway
     runs = (out / "runs.md").read_text()

@@ -45,6 +45,7 @@ from bench.plots.stats import aggregate_name, improvement_estimates, iqm_estimat
 
 MILESTONES = [50_000, 100_000]
 WINDOW = 10_000  # one calibration per window, at its end
+FULL_PAIRS = 9  # 3 seeds against 3: the design's rule is for these
 ACTORS = ("sac", "td3")
 STRATEGIES = ("qr", "iqn", "fqf", "fqf equal", None)  # None: the expected-value baseline
 PICTURE_SEED = 1  # the distribution pictures are of one seed per agent (as docs/features.md's): its model is kept
@@ -73,7 +74,9 @@ COMPARISONS = comparisons()
 
 def reading(won: float, pairs: int, poi) -> str:
     """The page's rule for one pair: apart (every pair won, either way), level (the interval holds 0.5),
-    else not told apart."""
+    else not told apart; decided at 3 runs against 3 (9 pairs), read as too few below."""
+    if pairs < FULL_PAIRS:
+        return f"too few runs: the rule reads {FULL_PAIRS} pairs"
     if won == pairs:
         return "apart: X above Y in every pair"
     if won == 0:
