@@ -145,7 +145,8 @@ def draw(agents: dict, out: Path, milestones: list):
         milestone_axis(ax, milestones, last)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8, loc="upper left")
-    axes[0].set_ylabel("evaluation return (mean over seeds, band: lowest to highest)")
+    axes[0].set_ylabel("evaluation return")
+    fig.suptitle("The mean over seeds, the band from the lowest to the highest", fontsize=9)
     fig.tight_layout()
     fig.savefig(out / "strategies.png", dpi=110)
     plt.close(fig)
