@@ -123,6 +123,13 @@ def curves(runs: list):
     return per_step([(r.steps, r.returns) for r in runs])
 
 
+def plot_band(ax, runs: list, label: str):
+    """The runs' mean evaluation return over the steps, the band from the lowest to the highest."""
+    steps, mean, low, high = curves(runs)
+    line, = ax.plot(steps, mean, lw=1.2, label=f"{label} ({len(runs)})")
+    ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.15, lw=0)
+
+
 def draw(agents: dict, out: Path, milestones: list):
     import matplotlib
 
@@ -138,9 +145,7 @@ def draw(agents: dict, out: Path, milestones: list):
         for strategy in STRATEGIES:
             runs = agents.get(agent(actor, strategy))
             if runs:
-                steps, mean, low, high = curves(runs)
-                line, = ax.plot(steps, mean, lw=1.2, label=f"{label(strategy)} ({len(runs)})")
-                ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.15, lw=0)
+                plot_band(ax, runs, label(strategy))
         ax.set_title(f"{actor.upper()}: the fraction strategies, AntBulletEnv-v0, N = 7")
         milestone_axis(ax, milestones, last)
         if ax.get_legend_handles_labels()[0]:
@@ -156,9 +161,7 @@ def draw(agents: dict, out: Path, milestones: list):
         for actor in ACTORS:
             runs = agents.get(agent(actor, strategy))
             if runs:
-                steps, mean, low, high = curves(runs)
-                line, = ax.plot(steps, mean, lw=1.2, label=f"{agent(actor, strategy)} ({len(runs)})")
-                ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.15, lw=0)
+                plot_band(ax, runs, agent(actor, strategy))
         ax.set_title(label(strategy))
         milestone_axis(ax, milestones, last)
         if ax.get_legend_handles_labels()[0]:

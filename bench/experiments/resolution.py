@@ -24,7 +24,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:  # run as a file: the project root on the path, for `import bench.*`
     sys.path.insert(0, str(ROOT))
-from bench.experiments.ant100k import curves, write_tables  # noqa: E402
+from bench.experiments.ant100k import plot_band, write_tables  # noqa: E402
 from bench.experiments.horizon import archive_run, milestone_axis, read_scalars  # noqa: E402
 from bench.plots.runs import load_runs  # noqa: E402
 
@@ -89,9 +89,7 @@ def draw(agents: dict, out: Path, milestones: list):
         for n in RESOLUTIONS:
             runs = agents.get(agent(strategy, n))
             if runs:
-                steps, mean, low, high = curves(runs)
-                line, = ax.plot(steps, mean, lw=1.2, label=f"N = {n} ({len(runs)})")
-                ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.15, lw=0)
+                plot_band(ax, runs, f"N = {n}")
         ax.set_title(f"sac_{strategy}")
         milestone_axis(ax, milestones, last)
         if ax.get_legend_handles_labels()[0]:
