@@ -16,12 +16,9 @@ Choices the paper leaves open, and ours (one line of why each):
   (online) FPN proposes for (s', a'), those of the state-action its atoms describe; `shared`, FQF's
   Algorithm 1: at the online critic's own tau_hat of (s, a), both target critics read at critic c's
   fractions and the lower Q of the two there supplying c's atoms (clipped double-Q, per critic).
-- Target atoms: `--target-atom-weights width` (default) weights atom j by its step's width
-  tau'_{j+1} - tau'_j, the target critic's staircase; `equal` (1/N each) is FQF's paper's and this
-  paper's. Equal weights over unequal fractions make a biased target (the average that is unbiased
-  for IQN's uniform samples is not for FQF's proposals: bench/experiments/target_weights.py), and the
-  SAC with FQF fractions that people use (DSAC's public code, `next_presum_tau`) weights by width, as
-  a disabled branch of FQF's own code would. Evidence: docs/results/horizon.md (SAC, Hopper).
+- Target atoms: `--target-atom-weights width` (default) weights atom j by tau'_{j+1} - tau'_j;
+  `equal` (1/N, FQF's paper's) biases the target over unequal fractions (target_weights.py in
+  bench/experiments); DSAC's code weights by width (`next_presum_tau`). Evidence: docs/results.
 - Critic loss: each critic's quantile Huber loss at its own tau_hat (detached: the FPN learns from
   the W1 gradient alone), summed over the critics (as SB3 sums the two MSE losses).
 - FPN loss: sum_i dW1/dtau_i * tau_i over the inner fractions (F^-1 detached) minus 0.05 times the
