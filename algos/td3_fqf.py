@@ -17,7 +17,7 @@ Choices the paper leaves open, and ours (one line of why each):
   fractions and the lower Q of the two there supplying c's atoms (clipped double-Q, per critic).
 - Target atoms: `--target-atom-weights width` (default) weights atom j by tau'_{j+1} - tau'_j;
   `equal` (1/N, FQF's paper's) biases the target over unequal fractions (target_weights.py in
-  bench/experiments); DSAC's code weights by width (`next_presum_tau`). Evidence: docs/results.
+  bench/experiments); DSAC's code does too (`next_presum_tau`). Evidence: docs/results/horizon.md.
 - Critic loss: each critic's quantile Huber loss at its own tau_hat (detached: the FPN learns from
   the W1 gradient alone), summed over the critics (as SB3 sums the two MSE losses).
 - FPN loss: sum_i dW1/dtau_i * tau_i over the inner fractions (F^-1 detached) minus 0.05 times the
